@@ -1,0 +1,5 @@
+import sys
+
+from hspose.cli import main
+
+sys.exit(main())

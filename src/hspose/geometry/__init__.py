@@ -1,0 +1,1 @@
+"""Rigid-body, box and camera maths (torch/numpy only, no learning)."""
