@@ -1,1 +1,6 @@
-"""hspose.model"""
+"""The HS-Pose network: encoder, heads, pose assembly, official-checkpoint conversion."""
+
+from hspose.model.encoder import EncoderFeatures, HSEncoder
+from hspose.model.hspose import PRESETS, HSPose, HSPoseConfig, assemble_rotation
+
+__all__ = ["EncoderFeatures", "HSEncoder", "HSPose", "HSPoseConfig", "PRESETS", "assemble_rotation"]

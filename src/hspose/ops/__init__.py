@@ -1,1 +1,22 @@
-"""hspose.ops"""
+"""Parameter-free point-set operations."""
+
+from hspose.ops.graph import (
+    graph_max_pool,
+    neighbor_directions,
+    neighborhood_max,
+    random_subsample,
+    upsample_nearest,
+)
+from hspose.ops.knn import knn_gather, knn_indices, nearest_index, squared_distances
+
+__all__ = [
+    "graph_max_pool",
+    "knn_gather",
+    "knn_indices",
+    "nearest_index",
+    "neighbor_directions",
+    "neighborhood_max",
+    "random_subsample",
+    "squared_distances",
+    "upsample_nearest",
+]

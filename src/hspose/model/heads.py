@@ -1,0 +1,105 @@
+"""Heads: features → quantities (HS-Pose Fig. 2, right; GPV-Pose's three branches).
+
+All heads are per-point linear stacks (the official 1×1 Conv1d) on channel-last features.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+__all__ = ["PooledRegressionHead", "ReconstructionHead", "BoxFaceHead", "PointMLP"]
+
+
+def _bn_relu(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
+    return (bn(x.reshape(-1, x.shape[-1])).view_as(x)).relu()
+
+
+class PooledRegressionHead(nn.Module):
+    """in → 1024 → 256 (per point, BN + ReLU) → max over points → 256 (BN + ReLU) → dropout → out.
+
+    One class, three instances: the y-axis head, the x-axis head (out = 1 confidence logit + 3
+    axis components) and the translation + size-residual head (out = 6).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, hidden: tuple[int, int, int] = (1024, 256, 256),
+                 dropout: float = 0.2):
+        super().__init__()
+        h1, h2, h3 = hidden
+        self.in_channels = in_channels
+        self.conv1 = nn.Linear(in_channels, h1)
+        self.conv2 = nn.Linear(h1, h2)
+        self.conv3 = nn.Linear(h2, h3)
+        self.conv4 = nn.Linear(h3, out_channels)
+        self.bn1 = nn.BatchNorm1d(h1)
+        self.bn2 = nn.BatchNorm1d(h2)
+        self.bn3 = nn.BatchNorm1d(h3)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(B, N, in) → (B, out)."""
+        return self.forward_hidden(self.conv1(features))
+
+    def forward_hidden(self, hidden: Tensor) -> Tensor:
+        """The head after its first linear layer: (B, N, 1024) pre-BN activations → (B, out).
+
+        Split out so the model can compute every head's first layer in one factorised product.
+        """
+        x = _bn_relu(self.bn2, self.conv2(_bn_relu(self.bn1, hidden))).amax(dim=1)
+        x = self.bn3(self.conv3(x)).relu()
+        return self.conv4(self.dropout(x))
+
+
+class PointMLP(nn.Module):
+    """Per-point Linear → BN → ReLU stack (the official ``conv1d_block``)."""
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...]):
+        super().__init__()
+        dims = (in_channels, *widths)
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.forward_hidden(self.linears[0](x))
+
+    def forward_hidden(self, hidden: Tensor) -> Tensor:
+        x = _bn_relu(self.norms[0], hidden)
+        for linear, norm in zip(self.linears[1:], self.norms[1:]):
+            x = _bn_relu(norm, linear(x))
+        return x
+
+
+class ReconstructionHead(nn.Module):
+    """256 → 128 (BN + ReLU) → 3: a per-point offset to the symmetry-reflected copy of the cloud."""
+
+    def __init__(self, in_channels: int = 256, hidden: int = 128):
+        super().__init__()
+        self.mlp = PointMLP(in_channels, (hidden,))
+        self.out = nn.Linear(hidden, 3)
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.out(self.mlp(features))
+
+
+class BoxFaceHead(nn.Module):
+    """[global (512), point (256), centred xyz (3)] → 512 → 256 → 128 → 30 per point.
+
+    Outputs, per point, the normals (18 = 6×3), distances (6) and confidence logits (6) of the six
+    box faces in the official order y+, x+, z+, x−, z−, y− (GPV-Pose's bounding-box voting).
+    """
+
+    def __init__(self, global_channels: int = 512, point_channels: int = 256,
+                 hidden: tuple[int, int, int] = (512, 256, 128)):
+        super().__init__()
+        self.global_channels = global_channels
+        self.point_channels = point_channels
+        self.mlp = PointMLP(global_channels + point_channels + 3, hidden)
+        self.out = nn.Linear(hidden[-1], 30)
+
+    def forward(self, global_feature: Tensor, point_features: Tensor, centred_points: Tensor) -> Tensor:
+        """(B, 512), (B, N, 256), (B, N, 3) → (B, N, 30)."""
+        w = self.mlp.linears[0].weight
+        g, p = self.global_channels, self.point_channels
+        # The global feature is the same for every point: one (B, 1, 512) product, broadcast.
+        hidden = (point_features @ w[:, g:g + p].T + centred_points @ w[:, g + p:].T
+                  + (global_feature @ w[:, :g].T + self.mlp.linears[0].bias).unsqueeze(1))
+        return self.out(self.mlp.forward_hidden(hidden))

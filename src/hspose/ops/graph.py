@@ -1,0 +1,51 @@
+"""Graph operations on point sets: directions to neighbours, neighbourhood max, pooling, upsampling."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from hspose.ops.knn import knn_gather
+
+__all__ = ["neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool", "upsample_nearest"]
+
+
+def neighbor_directions(points: Tensor, idx: Tensor) -> Tensor:
+    """Unit vectors from each point to its neighbours: (B, N, 3), (B, N, k) → (B, N, k, 3).
+
+    A neighbour at the same position (tiled duplicates) gives the zero vector, which the 3D-GC
+    kernel turns into a zero response, as in the official code.
+    """
+    return F.normalize(knn_gather(points, idx) - points.unsqueeze(2), dim=-1)
+
+
+def neighborhood_max(features: Tensor, idx: Tensor) -> Tensor:
+    """Channel-wise max over each point's neighbours: (B, M, C), (B, N, k) → (B, N, C)."""
+    return knn_gather(features, idx).amax(dim=2)
+
+
+def random_subsample(num_points: int, rate: int, generator: torch.Generator | None = None) -> Tensor:
+    """The official pooling keep-set: the first N // rate entries of one permutation (shared by the batch)."""
+    return torch.randperm(num_points, generator=generator)[: num_points // rate]
+
+
+def graph_max_pool(points: Tensor, features: Tensor, neighbors: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
+    """3D graph max pooling: max over each kept point's neighbours, then keep the subset.
+
+    Only the kept rows are reduced (the official code reduces all N rows and then drops 3/4).
+
+    Args:
+        points: (B, N, 3). features: (B, N, C). neighbors: (B, N, k) position neighbours.
+        keep: (N',) long indices shared by the whole batch.
+    Returns:
+        (points[:, keep] (B, N', 3), pooled features (B, N', C)).
+    """
+    keep = keep.to(points.device)
+    return points[:, keep], neighborhood_max(features, neighbors[:, keep])
+
+
+def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
+    """Copy each fine point's nearest coarse feature: (B, M, C), (B, N) → (B, N, C)."""
+    batch = torch.arange(features.shape[0], device=features.device).unsqueeze(1)
+    return features[batch, nearest]

@@ -1,0 +1,59 @@
+"""Neighbourhoods on (B, N, D) point or feature sets (no parameters)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["squared_distances", "knn_indices", "knn_gather", "nearest_index"]
+
+
+def squared_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
+    """(B, N, M) squared Euclidean distances by the expansion |x|² - 2 x·y + |y|².
+
+    The expansion is the one the official code uses, in the same order of float32 operations,
+    so that near-tied feature-space neighbours break the same way.
+    """
+    y = x if y is None else y
+    inner = -2.0 * torch.matmul(x, y.transpose(1, 2))
+    return inner + (x * x).sum(-1, keepdim=True) + (y * y).sum(-1).unsqueeze(1)
+
+
+def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
+    """Indices of the k nearest neighbours of each point, the point itself excluded.
+
+    Self is excluded by index (the diagonal is set to +inf), not by dropping rank 0 as the
+    official code does. The two agree unless points coincide: with exact duplicates (tiled
+    clouds, or bit-identical pooled features) a duplicate of point i is at distance 0 and is
+    returned as one of its neighbours, while i itself never is.
+
+    Args:
+        points: (B, N, D) positions or features.
+        k: neighbours per point, 1 <= k < N.
+        chunk_size: clouds per distance block; small blocks keep the (N, N) matrix in cache.
+    Returns:
+        (B, N, k) long; ``points[b, idx[b, i, j]]`` is the j-th nearest neighbour of ``points[b, i]``.
+    """
+    if points.dim() != 3:
+        raise ValueError(f"points must be (B, N, D), got shape {tuple(points.shape)}")
+    n = points.shape[1]
+    if not 1 <= k < n:
+        raise ValueError(f"need 1 <= k < N for a self-excluding kNN, got k={k}, N={n}")
+    out = []
+    eye = torch.eye(n, dtype=torch.bool, device=points.device)
+    for start in range(0, points.shape[0], chunk_size):
+        distance = squared_distances(points[start:start + chunk_size])
+        distance.masked_fill_(eye, float("inf"))
+        out.append(distance.topk(k, dim=-1, largest=False, sorted=True).indices)
+    return torch.cat(out, dim=0)
+
+
+def knn_gather(features: Tensor, idx: Tensor) -> Tensor:
+    """Gather neighbour rows: features (B, M, C), idx (B, N, k) into [0, M) → (B, N, k, C)."""
+    batch = torch.arange(features.shape[0], device=features.device).view(-1, *([1] * (idx.dim() - 1)))
+    return features[batch, idx]
+
+
+def nearest_index(target: Tensor, source: Tensor) -> Tensor:
+    """For each target point the index of its nearest source point: (B, N1, 3), (B, N2, 3) → (B, N1)."""
+    return squared_distances(target, source).argmin(dim=-1)
