@@ -1,0 +1,118 @@
+"""The hspose checkpoint file format, and nothing else.
+
+A checkpoint is a ``torch.save`` dict::
+
+    {"format": "hspose-checkpoint", "version": 1,
+     "model_config": HSPoseConfig.to_dict(), "model": state_dict,
+     # training checkpoints add: "step", "optimizer", "scheduler", "rng", "config", "git_revision", "seed", ...}
+
+Writes are atomic (temporary file in the same folder, fsync, rename), so a crash or a kill
+never leaves a truncated checkpoint behind. Official HS-Pose / GPV-Pose ``.pth`` files are
+recognised by their ``posenet_state_dict`` and converted on load.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hspose.model.convert import TRAINING_ONLY_PREFIXES, convert_official_state_dict
+from hspose.model.hspose import HSPose, HSPoseConfig
+
+__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "is_official_checkpoint",
+           "official_to_checkpoint"]
+
+FORMAT = "hspose-checkpoint"
+VERSION = 1
+log = logging.getLogger(__name__)
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+    """Atomically write ``payload`` (which must hold ``model_config`` and ``model``)."""
+    path = Path(path)
+    for key in ("model_config", "model"):
+        if key not in payload:
+            raise ValueError(f"checkpoint payload lacks {key!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"format": FORMAT, "version": VERSION, **payload}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(data, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _read(path: Path) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # truncated zip, pickle garbage, wrong file type
+        raise ValueError(f"cannot read checkpoint {path}: {error}") from error
+    if not isinstance(data, dict):
+        raise ValueError(f"checkpoint {path} holds a {type(data).__name__}, not a dict")
+    return data
+
+
+def is_official_checkpoint(data: dict) -> bool:
+    return "posenet_state_dict" in data or any(str(k).startswith("posenet.") for k in data)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Read an hspose checkpoint (validated), or an official one converted to our format."""
+    path = Path(path)
+    data = _read(path)
+    if is_official_checkpoint(data):
+        return official_to_checkpoint(data)
+    if data.get("format") != FORMAT:
+        raise ValueError(f"{path} is neither an hspose checkpoint nor an official HS-Pose/GPV-Pose one")
+    if data.get("version", 0) > VERSION:
+        raise ValueError(f"{path} has checkpoint version {data['version']}; this hspose reads up to {VERSION}")
+    for key in ("model_config", "model"):
+        if key not in data:
+            raise ValueError(f"checkpoint {path} lacks {key!r}")
+    return data
+
+
+def official_to_checkpoint(data: dict, preset: str | None = None) -> dict:
+    """Wrap an official checkpoint / posenet_state_dict as an hspose checkpoint dict.
+
+    The neighbour count is not stored in official files: the default preset is E0 (the released
+    HS-Pose configuration, 20 neighbours) for HS-Pose weights and A0 for GPV-Pose weights.
+    """
+    state = convert_official_state_dict(data)
+    has_ste = any(".ste." in k for k in state)
+    if preset is None:
+        preset = "E0" if has_ste else "A0"
+    config = HSPoseConfig.preset(preset)
+    if has_ste != config.ste:
+        raise ValueError(f"preset {preset} {'has' if config.ste else 'lacks'} STE but the official weights "
+                         f"{'have' if has_ste else 'lack'} it")
+    extra = {k: data[k] for k in ("seed", "epoch") if k in data}
+    return {"format": FORMAT, "version": VERSION, "model_config": config.to_dict(), "model": state,
+            "source": "official", **extra}
+
+
+def load_model(path_or_data: str | os.PathLike | dict, device: str | torch.device = "cpu") -> HSPose:
+    """Build the model a checkpoint describes and load its weights (in eval mode)."""
+    data = load_checkpoint(path_or_data) if not isinstance(path_or_data, dict) else path_or_data
+    model = HSPose(HSPoseConfig.from_dict(data["model_config"]))
+    missing, unexpected = model.load_state_dict(data["model"], strict=False)
+    bad_missing = [k for k in missing if not k.startswith(TRAINING_ONLY_PREFIXES)]
+    if bad_missing or unexpected:
+        raise ValueError(f"checkpoint does not fit the model: missing {bad_missing}, unexpected {unexpected}")
+    if missing:
+        log.info("checkpoint has no training-only heads (%d tensors); they stay freshly initialised", len(missing))
+    return model.to(device).eval()

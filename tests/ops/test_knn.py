@@ -1,0 +1,74 @@
+import pytest
+import torch
+
+from hspose.ops.knn import knn_gather, knn_indices, nearest_index, squared_distances
+
+
+def brute_force_knn(points, k):
+    b, n, _ = points.shape
+    out = torch.empty(b, n, k, dtype=torch.long)
+    for bi in range(b):
+        for i in range(n):
+            d = [((points[bi, i] - points[bi, j]) ** 2).sum().item() if j != i else float("inf") for j in range(n)]
+            out[bi, i] = torch.tensor(sorted(range(n), key=lambda j: d[j])[:k])
+    return out
+
+
+@pytest.mark.parametrize("dim", [3, 16])
+def test_knn_matches_brute_force(dim):
+    points = torch.randn(2, 40, dim, dtype=torch.float64)
+    assert torch.equal(knn_indices(points, 5), brute_force_knn(points, 5))
+
+
+def test_knn_chunking_does_not_change_result():
+    points = torch.randn(7, 50, 3)
+    assert torch.equal(knn_indices(points, 6, chunk_size=2), knn_indices(points, 6, chunk_size=100))
+
+
+def test_self_excluded_even_with_duplicates():
+    points = torch.randn(1, 20, 3)
+    points[0, 5] = points[0, 3]  # exact duplicate: it is a neighbour at distance 0, never self
+    idx = knn_indices(points, 4)
+    rows = torch.arange(20).view(1, 20, 1)
+    assert not (idx == rows).any()
+    assert idx[0, 3, 0] == 5 and idx[0, 5, 0] == 3
+
+
+def test_permutation_equivariance():
+    points = torch.randn(1, 30, 3, dtype=torch.float64)
+    perm = torch.randperm(30)
+    idx = knn_indices(points, 4)
+    idx_perm = knn_indices(points[:, perm], 4)
+    inverse = torch.argsort(perm)
+    # neighbour j of permuted point i is perm[idx_perm]; mapping back must give the original sets
+    mapped = perm[idx_perm][0][inverse]
+    assert torch.equal(mapped.sort(-1).values, idx[0].sort(-1).values)
+
+
+def test_knn_bad_input():
+    with pytest.raises(ValueError, match="k < N"):
+        knn_indices(torch.randn(1, 5, 3), 5)
+    with pytest.raises(ValueError, match=r"\(B, N, D\)"):
+        knn_indices(torch.randn(5, 3), 2)
+
+
+def test_gather_and_nearest():
+    features = torch.arange(24.0).view(2, 4, 3)
+    idx = torch.tensor([[[1, 2]], [[3, 0]]])
+    out = knn_gather(features, idx)
+    assert out.shape == (2, 1, 2, 3)
+    assert torch.equal(out[1, 0, 0], features[1, 3]) and torch.equal(out[0, 0, 1], features[0, 2])
+    target = torch.tensor([[[0.0, 0, 0], [1.0, 1, 1]]])
+    source = torch.tensor([[[0.9, 1, 1], [0.1, 0, 0], [5.0, 5, 5]]])
+    assert nearest_index(target, source).tolist() == [[1, 0]]
+
+
+def test_gather_gradient():
+    features = torch.randn(1, 6, 2, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 6, (1, 6, 3))
+    assert torch.autograd.gradcheck(lambda f: knn_gather(f, idx), (features,))
+
+
+def test_squared_distances_reference():
+    x = torch.randn(2, 9, 4, dtype=torch.float64)
+    torch.testing.assert_close(squared_distances(x), torch.cdist(x, x) ** 2)
