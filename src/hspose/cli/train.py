@@ -1,0 +1,24 @@
+"""hspose train: one experiment from a YAML config (also under torchrun for several GPUs)."""
+
+NAME = "train"
+HELP = "train HS-Pose from a YAML config (torchrun --nproc_per_node=N for several GPUs/processes)"
+
+
+def add_arguments(parser):
+    parser.add_argument("config", help="experiment YAML (see configs/)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set train.steps=1000 --set model.preset=E0")
+    parser.add_argument("--resume", nargs="?", const=True, default=None, metavar="CKPT",
+                        help="resume the run in train.out_dir from its latest checkpoint, or from CKPT")
+
+
+def run(args) -> int:
+    from hspose.config import load_config
+    from hspose.engine.train import train
+
+    config = load_config(args.config, args.overrides)
+    result = train(config, resume=args.resume)
+    state = "interrupted" if result["interrupted"] else "finished"
+    print(f"{state} at step {result['step']} ({result['skipped_steps']} non-finite steps skipped); "
+          f"checkpoints in {config.train.out_dir}/checkpoints")
+    return 130 if result["interrupted"] else 0

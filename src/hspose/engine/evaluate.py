@@ -1,0 +1,242 @@
+"""Evaluation: run a model over a test split with its detections, score it with the NOCS metric.
+
+Per frame: all detections form one batch; point sampling and pooling keep-sets are drawn from
+``hspose.seeding`` (pure functions of the evaluation seed and the frame index), so a frame's
+poses do not depend on the frames before it. A detection with too few points is reported and
+left out; its frame still counts (the official evaluation drops the whole frame, §7 bug 3).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hspose.categories import CATEGORY_NAMES
+from hspose.config import ExperimentConfig
+from hspose.data.datasets import EvalDataset, EvalFrame
+from hspose.evaluation import compute_nocs_map, save_frame_result
+from hspose.evaluation.plots import plot_metric_vs_outlier_ratio
+from hspose.evaluation.report import format_table, write_report
+from hspose.model.hspose import HSPose
+from hspose.seeding import frame_generator
+
+__all__ = ["evaluate_model", "predict_frame", "frame_result", "hardware_description", "summarize_seeds",
+           "render_overlays", "evaluate_checkpoints"]
+
+log = logging.getLogger("hspose.evaluate")
+
+
+def hardware_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (CUDA {torch.version.cuda})"
+    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def predict_frame(model: HSPose, frame: EvalFrame, generator: torch.Generator, device: torch.device):
+    """(rotations (K',3,3), translations (K',3), sizes (K',3)) numpy for the frame's kept detections."""
+    if len(frame.points) == 0:
+        empty = np.zeros((0, 3))
+        return np.zeros((0, 3, 3)), empty, empty
+    with torch.inference_mode():
+        out = model(frame.points.to(device), frame.category.to(device), generator=generator)
+    return (out.rotation.double().cpu().numpy(), out.translation.double().cpu().numpy(),
+            out.size.double().cpu().numpy())
+
+
+def frame_result(frame: EvalFrame, rotations, translations, sizes) -> dict:
+    """The per-frame result dict of the field's format (pure R|t with metric scales)."""
+    rts = np.tile(np.eye(4), (len(rotations), 1, 1))
+    rts[:, :3, :3] = rotations
+    rts[:, :3, 3] = translations
+    kept = frame.kept
+    return {
+        "image_path": frame.frame,
+        "gt_class_ids": frame.gt_class_ids, "gt_RTs": frame.gt_RTs, "gt_scales": frame.gt_scales,
+        "gt_handle_visibility": frame.gt_handle_visibility,
+        "pred_class_ids": frame.pred_class_ids[kept], "pred_scores": frame.pred_scores[kept],
+        "pred_bboxes": frame.pred_bboxes[kept], "pred_RTs": rts, "pred_scales": np.asarray(sizes, np.float64),
+        "skipped": [(int(i), str(r)) for i, r in frame.skipped],
+    }
+
+
+def evaluate_model(model: HSPose, config: ExperimentConfig, *, split: str = "real_test", detections=None,
+                   seed: int | None = None, max_frames: int | None = None, outlier_ratio: float = 0.0,
+                   results_dir: str | Path | None = None, progress: bool = False) -> dict:
+    """Predict every frame of ``split`` and score it; returns metrics (NOCS and box IoU) and speed."""
+    device = next(model.parameters()).device
+    seed = config.eval.seed if seed is None else seed
+    root = Path(config.data.root)
+    kwargs = dict(num_points=config.data.num_points, seed=seed, mean_size_source=config.data.mean_size_source)
+    if outlier_ratio:
+        kwargs["outlier_ratio"] = outlier_ratio
+    if detections:
+        dataset = EvalDataset(root, split, detections_dir=detections, **kwargs)
+    else:
+        dataset = EvalDataset(root, split, use_gt_masks=True, **kwargs)
+    count = len(dataset) if max_frames is None else min(len(dataset), max_frames)
+    was_training = model.training
+    model.eval()
+    frames, network_s, total_s, objects, skipped = [], [], [], 0, 0
+    iterator = range(count)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc=f"evaluate {split}", unit="frame", dynamic_ncols=True)
+    try:
+        for index in iterator:
+            start = time.perf_counter()
+            frame = dataset[index]
+            _sync(device)
+            net_start = time.perf_counter()
+            rotations, translations, sizes = predict_frame(model, frame, frame_generator(seed, index), device)
+            _sync(device)
+            end = time.perf_counter()
+            result = frame_result(frame, rotations, translations, sizes)
+            frames.append(result)
+            objects += len(rotations)
+            skipped += len(frame.skipped)
+            if len(rotations):
+                network_s.append(end - net_start)
+                total_s.append(end - start)
+            if results_dir is not None:
+                parts = frame.frame.split("/")
+                save_frame_result(Path(results_dir) / f"results_{parts[-3]}_{parts[-2]}_{parts[-1]}.pkl", result)
+    finally:
+        model.train(was_training)
+    speed = {
+        "hardware": hardware_description(device),
+        "frames": count, "objects": objects, "skipped_detections": skipped,
+        "network_ms_per_frame": 1000 * statistics.median(network_s) if network_s else None,
+        "end_to_end_ms_per_frame": 1000 * statistics.median(total_s) if total_s else None,
+    }
+    if network_s:
+        speed["network_fps"] = 1000 / speed["network_ms_per_frame"]
+        speed["end_to_end_fps"] = 1000 / speed["end_to_end_ms_per_frame"]
+    return {"frames": frames, "metrics": compute_nocs_map(frames, iou="nocs"),
+            "box_metrics": compute_nocs_map(frames, iou="box"), "speed": speed}
+
+
+def summarize_seeds(summaries: list[dict]) -> dict:
+    """{row: {metric: (mean, std)}} in percent over evaluation seeds."""
+    out = {}
+    for row in summaries[0]:
+        out[row] = {}
+        for key in summaries[0][row]:
+            values = [100 * s[row][key] for s in summaries]
+            out[row][key] = (float(np.mean(values)), float(np.std(values)))
+    return out
+
+
+def _seed_table(stats: dict, keys=("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm")) -> str:
+    lines = ["| | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    for row in ("mean", *CATEGORY_NAMES):
+        if row in stats:
+            lines.append(f"| {row} | " + " | ".join(f"{stats[row][k][0]:.1f} ± {stats[row][k][1]:.1f}" for k in keys)
+                         + " |")
+    return "\n".join(lines)
+
+
+def render_overlays(config: ExperimentConfig, frames: list[dict], out_dir: Path, count: int, split: str) -> list[Path]:
+    """Ground-truth boxes in white and predictions in green on the colour images (the paper's figure)."""
+    from PIL import Image
+
+    from hspose.data.camera import intrinsics_for
+    from hspose.evaluation.visualize import draw_pose_boxes
+
+    source = EvalDataset.SPLITS[split][0]
+    intrinsics = intrinsics_for(Path(config.data.root), source)
+    K = intrinsics.as_matrix()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for result in frames[:count]:
+        color_path = Path(config.data.root) / source / f"{result['image_path']}_color.png"
+        if not color_path.is_file():
+            log.warning("no colour image %s; overlay skipped", color_path)
+            continue
+        image = np.asarray(Image.open(color_path).convert("RGB"))
+        scale = np.cbrt(np.linalg.det(result["gt_RTs"][:, :3, :3])) if len(result["gt_RTs"]) else np.zeros(0)
+        gt_rot = result["gt_RTs"][:, :3, :3] / scale[:, None, None] if len(scale) else np.zeros((0, 3, 3))
+        image = draw_pose_boxes(image, K, gt_rot, result["gt_RTs"][:, :3, 3], result["gt_scales"] * scale[:, None],
+                                color=(255, 255, 255), draw_axes=False)
+        image = draw_pose_boxes(image, K, result["pred_RTs"][:, :3, :3], result["pred_RTs"][:, :3, 3],
+                                result["pred_scales"], color=(0, 255, 0))
+        path = out_dir / (result["image_path"].replace("/", "_") + ".png")
+        Image.fromarray(image).save(path)
+        written.append(path)
+    return written
+
+
+def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_dir: str | Path, *,
+                         labels: list[str] | None = None, split: str = "real_test", detections=None,
+                         seeds: int = 1, outlier_ratios: list[float] | None = None, visualize: int = 0,
+                         max_frames: int | None = None, device: str = "cpu", progress: bool = True) -> dict:
+    """The ``hspose evaluate`` job: results, report, seeds study, outlier study, overlays."""
+    from hspose.checkpoint import load_model
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    labels = labels or [Path(c).stem for c in checkpoints]
+    if len(labels) != len(checkpoints):
+        raise ValueError(f"{len(labels)} labels for {len(checkpoints)} checkpoints")
+    summary: dict = {"checkpoints": dict(zip(labels, checkpoints)), "split": split}
+    outlier_results: dict = {}
+    for label, checkpoint in zip(labels, checkpoints):
+        model = load_model(checkpoint, device=device)
+        target = out_dir if len(checkpoints) == 1 else out_dir / label
+        base_seed = config.eval.seed
+        main = evaluate_model(model, config, split=split, detections=detections, seed=base_seed,
+                              max_frames=max_frames, results_dir=target / "results", progress=progress)
+        extra = {}
+        per_seed = [main["metrics"].summary()]
+        for extra_seed in range(1, seeds):
+            run = evaluate_model(model, config, split=split, detections=detections, seed=base_seed + extra_seed,
+                                 max_frames=max_frames, progress=progress)
+            per_seed.append(run["metrics"].summary())
+        if seeds > 1:
+            stats = summarize_seeds(per_seed)
+            extra[f"Mean ± std over {seeds} evaluation seeds ({base_seed}…{base_seed + seeds - 1}), NOCS IoU"] = \
+                _seed_table(stats)
+            (target / "metrics_seeds.json").write_text(json.dumps(stats, indent=2, ensure_ascii=False))
+            summary.setdefault("seeds", {})[label] = stats
+        if outlier_ratios:
+            curve = {}
+            for ratio in outlier_ratios:
+                run = main if ratio == 0 else evaluate_model(
+                    model, config, split=split, detections=detections, seed=base_seed, max_frames=max_frames,
+                    outlier_ratio=ratio, progress=progress)
+                curve[float(ratio)] = run["metrics"].summary()["mean"]
+            outlier_results[label] = curve
+        if visualize:
+            overlays = render_overlays(config, main["frames"], target / "overlays", visualize, split)
+            if overlays:
+                extra["Qualitative results (ground truth white, prediction green)"] = "\n".join(
+                    f"![{p.stem}](overlays/{p.name})" for p in overlays)
+        report = write_report(target, main["metrics"], main["box_metrics"], title=f"hspose evaluation: {label}",
+                              extra_sections=extra, speed=main["speed"])
+        print(format_table(main["metrics"], main["box_metrics"]))
+        print(f"report: {report}")
+        summary.setdefault("reports", {})[label] = str(report)
+        summary.setdefault("speed", {})[label] = main["speed"]
+        summary.setdefault("metrics", {})[label] = main["metrics"].summary()
+    if outlier_results:
+        keys = ["IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm"]
+        plot = plot_metric_vs_outlier_ratio(outlier_results, keys, out_dir / "outlier_robustness.png")
+        (out_dir / "outlier_robustness.json").write_text(
+            json.dumps({k: {str(r): v for r, v in c.items()} for k, c in outlier_results.items()}, indent=2,
+                       ensure_ascii=False))
+        summary["outlier_plot"] = str(plot)
+        summary["outliers"] = outlier_results
+    (out_dir / "evaluate_summary.json").write_text(json.dumps(summary, indent=2, ensure_ascii=False, default=str))
+    return summary
