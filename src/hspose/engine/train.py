@@ -285,6 +285,8 @@ class Trainer:
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         writer = self._tensorboard() if self.is_main else None
         metrics_file = open(self.out_dir / "metrics.jsonl", "a") if self.is_main else None  # noqa: SIM115
+        if self.step == 0:
+            self.save()  # the untrained model: the baseline every evaluation of this run is compared to
         last: dict[str, float] = {}
         try:
             from tqdm import tqdm

@@ -1,0 +1,22 @@
+"""hspose demo: the synthetic end-to-end job (data → prepare → train → evaluate → report)."""
+
+NAME = "demo"
+HELP = "run the synthetic demo end to end: generate data, prepare, train, evaluate, write a report"
+
+
+def add_arguments(parser):
+    parser.add_argument("--out", default="runs/demo", help="output folder (re-running reuses what is done)")
+    parser.add_argument("--config", default=None, help="training config (default configs/synthetic_demo.yaml)")
+    parser.add_argument("--train-frames", type=int, default=160)
+    parser.add_argument("--test-frames", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0, help="data seed")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+
+def run(args) -> int:
+    from hspose.engine.demo import run_demo
+
+    run_demo(args.out, args.config, train_frames=args.train_frames, test_frames=args.test_frames, seed=args.seed,
+             workers=args.workers, overrides=args.overrides)
+    return 0

@@ -1,0 +1,117 @@
+"""The main job, end to end on synthetic data: synth → prepare → train → evaluate → report.
+
+Every stage is resumable, so re-running the demo reuses what is already done: the generator
+skips finished frames, ``prepare`` skips labelled frames, training resumes from its last
+checkpoint (and does nothing once finished), evaluation is re-run (it takes seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from hspose.config import load_config
+
+__all__ = ["run_demo", "DEMO_CONFIG"]
+
+log = logging.getLogger("hspose.demo")
+DEMO_CONFIG = Path(__file__).resolve().parents[3] / "configs" / "synthetic_demo.yaml"
+
+
+def _stage(name: str):
+    print(f"\n=== {name} ===", flush=True)
+    return time.perf_counter()
+
+
+def plot_training_curve(metrics_path: Path, out_path: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    if not records:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot([r["step"] for r in records], [r["total"] for r in records], label="total loss")
+    for key in ("translation", "axis_y_l1", "size_residual"):
+        if key in records[0]:
+            ax.plot([r["step"] for r in records], [r[key] for r in records], label=key, alpha=0.7)
+    ax.set_xlabel("step")
+    ax.set_ylabel("weighted loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path
+
+
+def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 160,
+             test_frames: int = 30, seed: int = 0, workers: int = 2, overrides: list[str] | None = None) -> Path:
+    from hspose.checkpoint import load_model
+    from hspose.data.prepare import prepare
+    from hspose.engine.evaluate import evaluate_model, render_overlays
+    from hspose.engine.train import latest_checkpoint, train
+    from hspose.evaluation.report import format_table, write_report
+    from hspose.synth import generate_dataset
+
+    out_dir = Path(out_dir)
+    data_dir, train_dir, eval_dir = out_dir / "data", out_dir / "train", out_dir / "eval"
+    config = load_config(config_path or DEMO_CONFIG, [f"data.root={data_dir}", f"train.out_dir={train_dir}",
+                                                      f"eval.detections={data_dir / 'segmentation_results'}",
+                                                      *(overrides or [])])
+    timings = {}
+
+    start = _stage(f"1/4 synthetic data: {train_frames} train + {test_frames} test frames → {data_dir}")
+    generate_dataset(data_dir, train_frames, test_frames, seed, workers=workers, progress=True)
+    timings["synth_s"] = time.perf_counter() - start
+
+    start = _stage("2/4 prepare (labels, model points, lists)")
+    prepare(data_dir, workers=workers)
+    timings["prepare_s"] = time.perf_counter() - start
+
+    start = _stage(f"3/4 train {config.train.steps} steps ({config.model})")
+    last = latest_checkpoint(train_dir)
+    if last is not None and last.name == f"step_{config.train.steps:07d}.pt":
+        print(f"already trained: {last}")
+    else:
+        train(config, resume=True)
+    timings["train_s"] = time.perf_counter() - start
+    checkpoint = latest_checkpoint(train_dir)
+
+    start = _stage("4/4 evaluate on the synthetic test split with its detections")
+    model = load_model(checkpoint)
+    untrained = load_model(train_dir / "checkpoints" / "step_0000000.pt") if (
+        train_dir / "checkpoints" / "step_0000000.pt").is_file() else None
+    result = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
+                            results_dir=eval_dir / "results", progress=True)
+    overlays = render_overlays(config, result["frames"], eval_dir / "overlays", 4, "real_test")
+    timings["evaluate_s"] = time.perf_counter() - start
+
+    sections = {}
+    curve = plot_training_curve(train_dir / "metrics.jsonl", eval_dir / "training_loss.png")
+    if curve:
+        sections["Training loss"] = f"![training loss]({curve.name})"
+    if untrained is not None:
+        before = evaluate_model(untrained, config, split="real_test", detections=config.eval.detections)
+        sections["Before training (step 0), same frames and seed"] = format_table(
+            before["metrics"], before["box_metrics"], per_category=False)
+    if overlays:
+        sections["Qualitative results (ground truth white, prediction green)"] = "\n".join(
+            f"![{p.stem}](overlays/{p.name})" for p in overlays)
+    sections["Wall time"] = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
+    sections["What this is"] = (
+        f"A narrow HS-Pose ({config.model}) trained for {config.train.steps} steps of batch "
+        f"{config.train.batch_size} on {train_frames} synthetic frames, evaluated on {test_frames} held-out frames "
+        "with the generator's imperfect detections. It demonstrates the pipeline; paper-level accuracy needs the "
+        "real data and the full schedule (README: Training on REAL275).")
+    report = write_report(eval_dir, result["metrics"], result["box_metrics"], title="hspose demo (synthetic data)",
+                          extra_sections=sections, speed=result["speed"])
+    print(format_table(result["metrics"], result["box_metrics"], per_category=False))
+    print(f"\nreport:      {report}\ncheckpoint:  {checkpoint}\nresults:     {eval_dir / 'results'}\n"
+          f"tensorboard: tensorboard --logdir {train_dir / 'tensorboard'}")
+    return report
