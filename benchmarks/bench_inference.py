@@ -49,13 +49,14 @@ def run_official(model, points, category):
 
 def peak_memory_mb(preset, batch, impl):
     """Max RSS of a fresh process that builds the model and runs one forward, minus its idle RSS."""
+    here = str(Path(__file__).parent)
+    runner = "run_ours" if impl == "ours" else "run_official"
     code = (
-        "import os,sys,resource,torch;sys.path.insert(0,%r);torch.set_num_threads(2);"
-        "from bench_inference import *;m=HSPose(HSPoseConfig.preset(%r)).eval();p,c=make_inputs(%d);"
-        "base=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss;"
-        "(run_ours if %r=='ours' else run_official)(m,p,c);"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss-base)"
-    ) % (str(Path(__file__).parent), preset, batch, impl)
+        f"import sys,resource,torch;sys.path.insert(0,{here!r});torch.set_num_threads(2);"
+        f"from bench_inference import *;m=HSPose(HSPoseConfig.preset({preset!r})).eval();p,c=make_inputs({batch});"
+        f"base=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss;{runner}(m,p,c);"
+        f"print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss-base)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return int(out.stdout.strip().splitlines()[-1]) / 1024
 

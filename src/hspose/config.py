@@ -147,7 +147,13 @@ def config_to_dict(config: ExperimentConfig) -> dict:
 
 
 def _parse_value(text: str) -> Any:
-    return yaml.safe_load(text) if text != "" else ""
+    value = yaml.safe_load(text) if text != "" else ""
+    if isinstance(value, str):
+        try:  # YAML 1.1 reads "3e-4" as a string; a number is what anyone typing it means
+            return float(value)
+        except ValueError:
+            pass
+    return value
 
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:

@@ -5,6 +5,7 @@ from hspose import HSPose, HSPoseConfig
 from hspose.checkpoint import load_checkpoint, load_model, save_checkpoint
 from hspose.cli import main
 from hspose.model.convert import TRAINING_ONLY_PREFIXES, convert_official_state_dict
+
 from official_weights import key_records, make_official_state_dict
 
 

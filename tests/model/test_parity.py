@@ -5,6 +5,7 @@ import torch
 
 from hspose import HSPose, HSPoseConfig
 from hspose.model.convert import convert_official_state_dict
+
 from official_weights import make_official_state_dict
 from parity_data import PRESET_OF_CONFIG, all_cases, load_case, recorded_neighbors
 

@@ -226,7 +226,11 @@ class Trainer:
         base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
         sampler = _RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
         workers = self.config.data.workers
+        # Its own generator: creating an iterator draws a base seed, which must not come from the
+        # global RNG that dropout uses (a resumed run creates its iterator at another point).
+        generator = torch.Generator().manual_seed(self.config.seed + 3 + self.rank)
         return DataLoader(dataset, batch_size=batch, sampler=sampler, num_workers=workers, collate_fn=_collate,
+                          generator=generator,
                           pin_memory=self.device.type == "cuda", persistent_workers=False,
                           prefetch_factor=4 if workers else None, drop_last=True)
 

@@ -18,7 +18,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hspose.ops.graph import neighbor_directions
-from hspose.ops.knn import knn_gather
 
 __all__ = ["graph_conv_response", "GraphConv3d", "SurfaceConv3d", "SUPPORT_REDUCTIONS"]
 
@@ -57,6 +56,17 @@ def graph_conv_response(
         offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * n
         flat_neighbors = (neighbors + offsets).reshape(b * n, k)
         flat_support = support_features.reshape(b * n, sc)
+    if torch.compiler.is_exporting():
+        # Row chunks would fix the batch size of an exported graph; a static loop over the k
+        # neighbours with a running max gives the same numbers and never holds (B·N, k, S·C).
+        response = None
+        for j in range(k):
+            theta = torch.relu(flat_dirs[:, j] @ kernel_directions)  # (B·N, S·C)
+            if support_features is not None:
+                theta = theta * flat_support[flat_neighbors[:, j]]
+            response = theta if response is None else torch.maximum(response, theta)
+        response = response.view(b, n, num_supports, c)
+        return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
     out = []
     for start in range(0, b * n, rows_per_chunk):
         stop = start + rows_per_chunk

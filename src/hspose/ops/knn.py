@@ -39,8 +39,12 @@ def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
     n = points.shape[1]
     if not 1 <= k < n:
         raise ValueError(f"need 1 <= k < N for a self-excluding kNN, got k={k}, N={n}")
-    out = []
     eye = torch.eye(n, dtype=torch.bool, device=points.device)
+    if torch.compiler.is_exporting():
+        # A Python loop over batch chunks would fix the batch size of an exported graph.
+        distance = squared_distances(points).masked_fill(eye, float("inf"))
+        return distance.topk(k, dim=-1, largest=False, sorted=True).indices
+    out = []
     for start in range(0, points.shape[0], chunk_size):
         distance = squared_distances(points[start:start + chunk_size])
         distance.masked_fill_(eye, float("inf"))

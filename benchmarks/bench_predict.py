@@ -1,0 +1,91 @@
+"""End-to-end latency of PoseEstimator.estimate (depth + 5 masks at 640x480 → poses) and its parts,
+PyTorch eager vs ONNX Runtime, CPU, 2 threads, side by side in one run.
+
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_predict.py [--preset D0] [--repeats 10]
+
+Parts: preprocessing (checks, crops, back-projection, sampling), network (the forward, pose
+assembly included, as it is inside both graphs) and assembly (outputs → ObjectPose list).
+Weights are random (latency does not depend on them).
+"""
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from hspose import HSPose, HSPoseConfig  # noqa: E402
+from hspose.data.camera import REAL275  # noqa: E402
+from hspose.export import export_onnx  # noqa: E402
+from hspose.inference import PoseEstimator  # noqa: E402
+
+
+def box_scene(height=480, width=640):
+    """Five ray-cast boxes: depth (H, W) uint16 mm and masks (5, H, W) bool."""
+    K = REAL275.as_matrix()
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    rng = np.random.default_rng(0)
+    depth, owner = np.full((height, width), np.inf), np.full((height, width), -1)
+    centres = [(-0.2, 0.05, 0.75), (0.0, 0.1, 0.7), (0.18, 0.04, 0.8), (-0.05, -0.12, 0.9), (0.15, -0.13, 0.85)]
+    for i, centre in enumerate(centres):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        rotation = q * np.sign(np.linalg.det(q))
+        half = rng.uniform(0.03, 0.08, 3)
+        origin, direction = -rotation.T @ np.asarray(centre), rays @ rotation
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-half - origin) / direction, (half - origin) / direction
+        near, far = np.nanmax(np.minimum(t1, t2), -1), np.nanmin(np.maximum(t1, t2), -1)
+        hit = (near <= far) & (near > 0) & (near < depth)
+        depth[hit], owner[hit] = near[hit], i
+    depth_mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).astype(np.uint16)
+    return depth_mm, owner[None] == np.arange(len(centres))[:, None, None]
+
+
+def measure(estimator, depth, masks, categories, repeats):
+    estimator.warmup(batch_size=len(categories))
+    rows = {"preprocess": [], "network": [], "assembly": [], "end-to-end": []}
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        poses = estimator.estimate(depth, "real275", masks, categories)
+        rows["end-to-end"].append(time.perf_counter() - tic)
+        for key in ("preprocess", "network", "assembly"):
+            rows[key].append(estimator.last_timings[key])
+    assert len(poses) == len(categories)
+    return {k: 1000 * statistics.median(v) for k, v in rows.items()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="D0")
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = HSPose(HSPoseConfig.preset(args.preset)).eval()
+    depth, masks = box_scene()
+    categories = ["bottle", "bowl", "camera", "can", "mug"]
+    with tempfile.TemporaryDirectory() as tmp:
+        tic = time.perf_counter()
+        report = export_onnx(model, os.path.join(tmp, "model.onnx"), check_batches=(1, 5))
+        export_s = time.perf_counter() - tic
+        results = {"PyTorch": measure(PoseEstimator.from_model(model), depth, masks, categories, args.repeats),
+                   "ONNX Runtime": measure(PoseEstimator.from_onnx(os.path.join(tmp, "model.onnx"),
+                                                                  threads=args.threads),
+                                           depth, masks, categories, args.repeats)}
+    print(f"preset {args.preset}, 5 objects, 640x480, {args.threads} threads, median of {args.repeats}; "
+          f"export {export_s:.0f} s, max |ONNX - PyTorch| {report['max_abs_diff']:.1e}")
+    print(f"{'ms per frame':<14}" + "".join(f"{name:>14}" for name in results) + f"{'ORT / torch':>14}")
+    for key in ("preprocess", "network", "assembly", "end-to-end"):
+        a, b = results["PyTorch"][key], results["ONNX Runtime"][key]
+        print(f"{key:<14}{a:14.2f}{b:14.2f}{b / a:14.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,195 @@
+"""Camera intrinsics as data, back-projection, and the NOCS depth readers.
+
+Depth images hold integer depth units (millimetres for NOCS); ``depth_scale`` is the number of
+units per metre (1000 for NOCS) wherever a function turns depth into metres.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "Intrinsics",
+    "REAL275",
+    "CAMERA25",
+    "backproject",
+    "decode_depth",
+    "load_depth",
+    "read_png",
+    "CAMERA_NO_DEPTH",
+    "intrinsics_for",
+]
+
+# CAMERA renders write this value where no object was rendered.
+CAMERA_NO_DEPTH = 32001
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels, image size in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int = 640
+    height: int = 480
+
+    def as_matrix(self) -> np.ndarray:
+        """(3, 3) float64 K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_matrix(cls, K, width: int = 640, height: int = 480) -> Intrinsics:
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"intrinsics matrix must be (3, 3), got {K.shape}")
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "intrinsics") -> Intrinsics:
+        try:
+            if "K" in data:
+                return cls.from_matrix(data["K"], data.get("width", 640), data.get("height", 480))
+            return cls(
+                float(data["fx"]),
+                float(data["fy"]),
+                float(data["cx"]),
+                float(data["cy"]),
+                int(data.get("width", 640)),
+                int(data.get("height", 480)),
+            )
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"{where}: needs fx, fy, cx, cy (or K), missing/invalid {error}") from None
+
+    @classmethod
+    def from_json(cls, path, key: str | None = None) -> Intrinsics:
+        """Read ``{"fx":…, "fy":…, "cx":…, "cy":…, "width":…, "height":…}`` (or ``"K"``).
+
+        A file with one entry per dataset (e.g. ``{"Real": {...}, "CAMERA": {...}}``) is read with
+        ``key``; without ``key`` a file holding a single such entry is accepted.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"intrinsics file not found: {path}")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: not valid JSON ({error})") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object")
+        if "fx" in data or "K" in data:
+            return cls.from_dict(data, str(path))
+        if key is not None and key in data and isinstance(data[key], dict):
+            return cls.from_dict(data[key], f"{path}[{key!r}]")
+        entries = [v for v in data.values() if isinstance(v, dict)]
+        if key is None and len(entries) == 1:
+            return cls.from_dict(entries[0], str(path))
+        raise ValueError(f"{path}: no intrinsics for {key!r}; keys: {sorted(data)}")
+
+
+REAL275 = Intrinsics(591.0125, 590.16775, 322.525, 244.11084, 640, 480)
+CAMERA25 = Intrinsics(577.5, 577.5, 319.5, 239.5, 640, 480)
+
+
+def _as_K(K) -> np.ndarray:
+    if isinstance(K, Intrinsics):
+        return K.as_matrix()
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be an Intrinsics or a (3, 3) matrix, got shape {K.shape}")
+    return K
+
+
+def backproject(depth_m: np.ndarray, K, mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points of the valid pixels, row-major order.
+
+    Args:
+        depth_m: (H, W) depth in metres; NaN, inf and values <= 0 are invalid.
+        K: ``Intrinsics`` or (3, 3) matrix.
+        mask: optional (H, W) bool, pixels to keep.
+    Returns:
+        (N, 3) float32, x = (u − cx)·z/fx, y = (v − cy)·z/fy.
+    """
+    depth_m = np.asarray(depth_m)
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {depth_m.shape}")
+    K = _as_K(K)
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != depth_m.shape:
+            raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth_m.shape}")
+        valid &= mask.astype(bool)
+    v, u = np.nonzero(valid)
+    z = depth_m[v, u].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=-1).astype(np.float32)
+
+
+def read_png(path, what: str = "PNG image") -> np.ndarray:
+    """Decode an image fully; a missing, truncated or corrupt file raises naming the file."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        with Image.open(path) as image:
+            image.load()
+            if image.mode in ("I;16", "I;16B", "I;16L"):
+                array = np.asarray(image, dtype=np.uint16)
+            elif image.mode == "P":
+                array = np.asarray(image.convert("RGB"))
+            else:
+                array = np.asarray(image)
+    except UnidentifiedImageError:
+        raise ValueError(f"{path}: corrupt {what} (not a decodable image)") from None
+    except (OSError, SyntaxError, ValueError) as error:
+        raise ValueError(f"{path}: truncated or corrupt {what} ({error})") from None
+    return array
+
+
+def decode_depth(array: np.ndarray, where: str = "depth") -> np.ndarray:
+    """(H, W) uint16 depth units from a decoded depth PNG.
+
+    Single-channel 16-bit images (REAL275) are returned as they are. Three/four-channel 8-bit
+    images (CAMERA) encode ``G·256 + R`` in Pillow's RGB order (``256·c[1] + c[2]`` in OpenCV's
+    BGR order); 32001 means no depth and becomes 0. The arithmetic is done in int32 because
+    ``uint8 * 256`` overflows on numpy 2.
+    """
+    array = np.asarray(array)
+    if array.ndim == 2:
+        if array.dtype == np.uint16:
+            return array
+        if np.issubdtype(array.dtype, np.integer):
+            if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
+                raise ValueError(f"{where}: depth values outside uint16 range")
+            return array.astype(np.uint16)
+        raise ValueError(f"{where}: unsupported single-channel depth dtype {array.dtype}")
+    if array.ndim == 3 and array.shape[2] in (3, 4) and array.dtype == np.uint8:
+        depth = array[:, :, 1].astype(np.int32) * 256 + array[:, :, 0].astype(np.int32)
+        depth[depth == CAMERA_NO_DEPTH] = 0
+        return depth.astype(np.uint16)
+    raise ValueError(f"{where}: unsupported depth image shape {array.shape} / dtype {array.dtype}")
+
+
+def load_depth(path) -> np.ndarray:
+    """(H, W) uint16 depth units (mm for NOCS) from a REAL275 or CAMERA ``_depth.png``."""
+    return decode_depth(read_png(path, "depth PNG"), str(path))
+
+
+def intrinsics_for(root, source: str) -> Intrinsics:
+    """``ROOT/intrinsics.json`` when present (entry ``source`` if it has several), else the standard
+    REAL275 (``source`` "Real") or CAMERA25 ("CAMERA") intrinsics."""
+    if source not in ("Real", "CAMERA"):
+        raise ValueError(f"source must be 'Real' or 'CAMERA', got {source!r}")
+    path = Path(root) / "intrinsics.json"
+    if path.is_file():
+        return Intrinsics.from_json(path, key=source)
+    return REAL275 if source == "Real" else CAMERA25

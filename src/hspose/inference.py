@@ -1,0 +1,318 @@
+"""Single-frame inference: depth + instance masks + categories → 6D poses and sizes.
+
+```python
+from hspose import PoseEstimator
+estimator = PoseEstimator.from_checkpoint("model.pt", device="cpu")   # ours, or an official model.pth
+poses = estimator.estimate(depth, "real275", masks, ["mug", "bowl"])   # depth (H, W) in mm
+poses[0].rotation, poses[0].translation, poses[0].size               # (3, 3), (3,) m, (3,) m
+poses.skipped                                                        # [SkippedObject(index, category, reason)]
+```
+
+The preprocessing is the evaluation one (:func:`hspose.data.preprocess.frame_object_points`), and
+the randomness is that of evaluation frame ``frame_index``: point sampling draws from
+``numpy.random.default_rng([seed, frame_index])`` (as :class:`~hspose.data.datasets.EvalDataset`)
+and the two pooling keep-sets from :func:`frame_generator` ``(seed, frame_index)``, so a call
+repeats exactly and matches evaluating the same frame. All objects of a frame share one forward
+(and, as in the official batched evaluation, one pair of keep-sets).
+
+The same estimator runs an exported ONNX graph (:meth:`PoseEstimator.from_onnx`, see
+:mod:`hspose.export`); the keep-sets are then graph inputs drawn by the same code.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from hspose.categories import CATEGORY_NAMES, category_id
+from hspose.data.camera import CAMERA25, REAL275, Intrinsics
+from hspose.data.preprocess import NUM_POINTS, frame_object_points
+from hspose.ops.graph import random_subsample
+from hspose.structures import ObjectPose
+
+__all__ = [
+    "PoseEstimator",
+    "FramePoses",
+    "SkippedObject",
+    "MIN_POINTS",
+    "NAMED_INTRINSICS",
+    "frame_generator",
+    "draw_keep_sets",
+    "resolve_intrinsics",
+]
+
+log = logging.getLogger(__name__)
+
+# Fewer valid depth pixels than this and an object is skipped (a pose from a handful of points
+# is noise; the official evaluation only refuses below 2).
+MIN_POINTS = 50
+NAMED_INTRINSICS = {"real275": REAL275, "camera25": CAMERA25}
+
+
+class SkippedObject(NamedTuple):
+    """An input object that produced no pose."""
+
+    index: int       # position in the masks given to ``estimate``
+    category: int    # 0-based
+    reason: str
+
+
+class FramePoses(list):
+    """The ``ObjectPose`` list of one frame, plus which inputs they came from and what was skipped.
+
+    ``indices[i]`` is the mask index of ``self[i]``; ``skipped`` lists the other masks with a reason.
+    """
+
+    def __init__(self, poses=(), indices=(), skipped=()):
+        super().__init__(poses)
+        self.indices: list[int] = list(indices)
+        self.skipped: list[SkippedObject] = list(skipped)
+
+    def __repr__(self) -> str:
+        return f"FramePoses({list.__repr__(self)}, indices={self.indices}, skipped={self.skipped})"
+
+
+def frame_generator(seed: int, frame_index: int = 0) -> torch.Generator:
+    """The CPU generator of the pooling keep-sets of frame ``frame_index`` (evaluation uses the same)."""
+    state = np.random.SeedSequence([int(seed), int(frame_index), 1]).generate_state(1, dtype=np.uint64)[0]
+    return torch.Generator().manual_seed(int(state))
+
+
+def draw_keep_sets(generator: torch.Generator, num_points: int, rate: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two pooling keep-sets (N // rate,), (N // rate², ), in the order the encoder draws them."""
+    first = random_subsample(num_points, rate, generator)
+    second = random_subsample(num_points // rate, rate, generator)
+    return first, second
+
+
+def resolve_intrinsics(K) -> np.ndarray:
+    """(3, 3) float64 K from an ``Intrinsics``, a (3, 3) array or a name ("real275", "camera25").
+
+    Raises ValueError for an unknown name, a wrong shape, non-finite entries, a last row other
+    than [0, 0, 1] or non-positive focal lengths (a non-invertible K).
+    """
+    if isinstance(K, str):
+        key = K.strip().lower()
+        if key not in NAMED_INTRINSICS:
+            raise ValueError(f"unknown intrinsics {K!r}; named ones: {', '.join(NAMED_INTRINSICS)}")
+        return NAMED_INTRINSICS[key].as_matrix()
+    if isinstance(K, Intrinsics):
+        K = K.as_matrix()
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"K must be an Intrinsics, a (3, 3) matrix or a name, got {type(K).__name__}") from None
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be a (3, 3) matrix, got shape {K.shape}")
+    if not np.isfinite(K).all():
+        raise ValueError("K contains NaN or inf")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+        raise ValueError(f"K's last row must be [0, 0, 1], got {K[2].tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(np.linalg.det(K)) < 1e-12:
+        raise ValueError(f"K is not invertible / has non-positive focal lengths: fx={K[0, 0]}, fy={K[1, 1]}")
+    return K
+
+
+def _check_depth(depth) -> np.ndarray:
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {depth.shape}")
+    if depth.dtype == bool or not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
+        raise ValueError(f"depth must be an integer or float image, got dtype {depth.dtype}")
+    if np.issubdtype(depth.dtype, np.floating):
+        valid = np.isfinite(depth) & (depth > 0)
+    else:
+        valid = depth > 0
+    if not valid.any():
+        raise ValueError("depth has no valid pixel: every value is zero, negative or NaN")
+    return depth
+
+
+def _check_masks(masks, shape: tuple[int, int]) -> np.ndarray:
+    masks = np.asarray(masks)
+    if masks.ndim != 3 or masks.shape[1:] != shape:
+        raise ValueError(f"masks must be (M, {shape[0]}, {shape[1]}) to match the depth image, got {masks.shape}")
+    if masks.dtype != bool:
+        raise ValueError(f"masks must be bool, got dtype {masks.dtype} (use masks != 0, or instance_ids == id)")
+    return masks
+
+
+def _check_categories(categories, count: int) -> np.ndarray:
+    if isinstance(categories, (str, int, np.integer)):
+        categories = [categories]
+    categories = list(categories)
+    if len(categories) != count:
+        raise ValueError(f"got {len(categories)} categories for {count} masks")
+    ids = []
+    for i, c in enumerate(categories):
+        try:
+            ids.append(category_id(c.item() if isinstance(c, np.generic) else c))
+        except ValueError as error:
+            raise ValueError(f"categories[{i}]: {error}") from None
+    return np.asarray(ids, dtype=np.int64)
+
+
+def _check_vector(values, count: int, name: str, width: int | None = None) -> np.ndarray:
+    shape = (count,) if width is None else (count, width)
+    try:
+        values = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numeric, shape {shape}") from None
+    if values.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {values.shape}")
+    if not np.isfinite(values).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return values
+
+
+class _TorchBackend:
+    def __init__(self, model, device):
+        self.model = model
+        self.device = torch.device(device)
+        self.pool_rate = model.config.pool_rate
+        self.min_points = model.encoder.min_points()
+        self.num_points = None  # any N the model accepts
+
+    def __call__(self, points, category, keep1, keep2):
+        with torch.inference_mode():
+            out = self.model(torch.from_numpy(points).to(self.device), torch.from_numpy(category).to(self.device),
+                             neighbors={"pool1_keep": keep1, "pool2_keep": keep2})
+            return tuple(t.float().cpu().numpy() for t in (out.rotation, out.translation, out.size))
+
+
+class _OnnxBackend:
+    def __init__(self, path, threads: int | None):
+        import onnxruntime
+
+        options = onnxruntime.SessionOptions()
+        if threads is not None:
+            options.intra_op_num_threads = int(threads)
+            options.inter_op_num_threads = 1
+        self.session = onnxruntime.InferenceSession(os.fspath(path), options, providers=["CPUExecutionProvider"])
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if "hspose" not in meta:
+            raise ValueError(f"{path} is not an hspose ONNX export (no 'hspose' metadata)")
+        info = json.loads(meta["hspose"])
+        self.pool_rate = int(info["pool_rate"])
+        self.num_points = int(info["num_points"])
+        self.min_points = self.num_points
+
+    def __call__(self, points, category, keep1, keep2):
+        return tuple(self.session.run(["rotation", "translation", "size"], {
+            "points": points, "category": category, "pool1_keep": keep1.numpy(), "pool2_keep": keep2.numpy()}))
+
+
+class PoseEstimator:
+    """Category-level pose and size of every segmented object of a depth frame."""
+
+    def __init__(self, backend, num_points: int = NUM_POINTS, seed: int = 0, min_points: int = MIN_POINTS):
+        if backend.num_points is not None and num_points != backend.num_points:
+            raise ValueError(f"this backend takes exactly {backend.num_points} points per object, got {num_points}")
+        if num_points < backend.min_points:
+            raise ValueError(f"num_points={num_points} is below the network's minimum {backend.min_points}")
+        if min_points < 1:
+            raise ValueError(f"min_points must be >= 1, got {min_points}")
+        self.backend = backend
+        self.num_points = int(num_points)
+        self.seed = int(seed)
+        self.min_points = int(min_points)
+        self.last_timings: dict[str, float] = {}
+
+    @classmethod
+    def from_checkpoint(cls, path, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
+                        threads: int | None = None, min_points: int = MIN_POINTS) -> PoseEstimator:
+        """An hspose checkpoint, or an official HS-Pose / GPV-Pose ``model.pth`` (converted on load).
+
+        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given.
+        """
+        from hspose.checkpoint import load_model
+
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        return cls.from_model(load_model(path, device), device, num_points, seed, min_points)
+
+    @classmethod
+    def from_model(cls, model, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
+                   min_points: int = MIN_POINTS) -> PoseEstimator:
+        """Wrap an in-memory :class:`~hspose.model.hspose.HSPose` (put in eval mode on ``device``)."""
+        return cls(_TorchBackend(model.to(device).eval(), device), num_points, seed, min_points)
+
+    @classmethod
+    def from_onnx(cls, path, seed: int = 0, threads: int | None = None, min_points: int = MIN_POINTS) -> PoseEstimator:
+        """An ONNX graph written by ``hspose export`` (run by onnxruntime on CPU)."""
+        backend = _OnnxBackend(path, threads)
+        return cls(backend, backend.num_points, seed, min_points)
+
+    def warmup(self, batch_size: int = 2, repeats: int = 2) -> None:
+        """Run the network on random clouds so the first real frame does not pay for allocations."""
+        rng = np.random.default_rng(0)
+        points = (rng.normal(size=(batch_size, self.num_points, 3)) * [0.05, 0.05, 0.05] + [0, 0, 0.7])
+        category = np.arange(batch_size, dtype=np.int64) % len(CATEGORY_NAMES)
+        for _ in range(repeats):
+            keep1, keep2 = draw_keep_sets(frame_generator(self.seed), self.num_points, self.backend.pool_rate)
+            self.backend(points.astype(np.float32), category, keep1, keep2)
+
+    def estimate(self, depth, K, masks, categories, depth_scale: float = 1000.0, scores=None, bboxes=None, *,
+                 frame_index: int = 0) -> FramePoses:
+        """Poses of the objects of one frame.
+
+        Args:
+            depth: (H, W) integer or float depth in units of 1/``depth_scale`` m (mm by default; pass
+                ``depth_scale=1`` for metres); zero, negative and NaN pixels are missing depth.
+            K: (3, 3) intrinsics, an :class:`~hspose.data.camera.Intrinsics`, or "real275" / "camera25".
+            masks: (M, H, W) bool instance masks.
+            categories: M names ("mug") or 0-based ids.
+            scores: (M,) detection scores (copied to the poses; 1.0 when omitted).
+            bboxes: (M, 4) y1, x1, y2, x2 detection boxes for the crop window (from the masks when omitted).
+            frame_index: mixes into the seed, as frame ``frame_index`` of an evaluation run.
+        Returns:
+            :class:`FramePoses`, one ``ObjectPose`` per object with at least ``min_points`` valid
+            depth pixels; the others are in ``.skipped`` with the reason. No objects → empty.
+        """
+        start = time.perf_counter()
+        depth = _check_depth(depth)
+        if not np.isfinite(depth_scale) or depth_scale <= 0:
+            raise ValueError(f"depth_scale must be a positive number (depth units per metre), got {depth_scale}")
+        K = resolve_intrinsics(K)
+        masks = _check_masks(masks, depth.shape)
+        count = len(masks)
+        category = _check_categories(categories, count)
+        scores = np.ones(count) if scores is None else _check_vector(scores, count, "scores")
+        if bboxes is not None:
+            bboxes = _check_vector(bboxes, count, "bboxes", 4).astype(np.int64)
+        rng = np.random.default_rng([self.seed, int(frame_index)])
+        points, kept, skipped_raw = frame_object_points(depth, K, masks, bboxes, self.num_points, rng,
+                                                        min_points=self.min_points, depth_scale=float(depth_scale))
+        skipped = [SkippedObject(int(i), int(category[i]), reason) for i, reason in skipped_raw]
+        timings = {"preprocess": time.perf_counter() - start, "network": 0.0, "assembly": 0.0}
+        if len(kept) == 0:
+            self.last_timings = timings
+            return FramePoses(skipped=skipped)
+
+        tic = time.perf_counter()
+        keep1, keep2 = draw_keep_sets(frame_generator(self.seed, frame_index), self.num_points, self.backend.pool_rate)
+        rotation, translation, size = self.backend(np.ascontiguousarray(points, dtype=np.float32), category[kept],
+                                                   keep1, keep2)
+        timings["network"] = time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        poses, indices = [], []
+        for row, index in enumerate(kept.tolist()):
+            r, t, s = (np.asarray(a[row], dtype=np.float64) for a in (rotation, translation, size))
+            if not (np.isfinite(r).all() and np.isfinite(t).all() and np.isfinite(s).all()):
+                skipped.append(SkippedObject(index, int(category[index]), "the network returned a non-finite pose"))
+                continue
+            poses.append(ObjectPose(int(category[index]), r, t, s, float(scores[index])))
+            indices.append(index)
+        skipped.sort(key=lambda s: s.index)
+        timings["assembly"] = time.perf_counter() - tic
+        self.last_timings = timings
+        for item in skipped:
+            log.info("object %d (%s) skipped: %s", item.index, CATEGORY_NAMES[item.category], item.reason)
+        return FramePoses(poses, indices, skipped)

@@ -1,0 +1,140 @@
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from hspose.categories import mean_size_table
+from hspose.data.datasets import EvalDataset, MixedDataset, MixedSourceSampler, PoseDataset, synthetic_dataset
+
+
+def test_training_sample_fields_and_units(prepared_tree):
+    root, truth, _ = prepared_tree
+    ds = PoseDataset(root, "Real", "train", seed=3)
+    assert len(ds) == 5  # honest (frame, instance) index: 3 + 2 instances
+    for item in range(len(ds)):
+        s = ds.sample(item)
+        assert s.points.shape == (1028, 3) and s.points.dtype == torch.float32
+        cat = int(s.category)
+        frame = ds.frames[ds._frame[item]]
+        inst = int(ds._instance_id[item])
+        _, model, scale, R, T = next(o for o in truth[frame] if o[0] == inst)
+        assert cat == model.class_id - 1
+        # Full extents in metres: the model's metric box (sampled surface points, so within 2 %).
+        assert np.allclose(s.size.numpy(), model.extents, rtol=0.02)
+        assert np.allclose(s.mean_size.numpy(), mean_size_table("real")[cat])
+        assert s.model_points.shape == (1024, 3)
+        assert np.allclose(np.ptp(s.model_points.numpy(), axis=0), s.size.numpy(), atol=1e-6)
+        # Observed points lie on the object: in the label's object frame, inside the box (+ noise margin).
+        local = (s.points - s.translation) @ s.rotation
+        # (The mug frame is re-centred on the body axis, so use the model points' box, not ±size/2.)
+        lo, hi = s.model_points.amin(0), s.model_points.amax(0)
+        inside = ((local >= lo - 0.005) & (local <= hi + 0.005)).all(1)
+        assert inside.float().mean() > 0.99  # the mask-noise band may add a neighbour's edge pixel
+        if cat == 5:
+            expected = [0, 1, 0, 0] if frame.endswith("0000") else [1, 0, 0, 0]
+            assert s.symmetry.tolist() == expected  # handle visibility folded in
+
+
+def test_samples_are_pure_functions_of_seed_and_index(prepared_tree):
+    root = prepared_tree[0]
+    a, b = PoseDataset(root, "Real", "train", seed=1), PoseDataset(root, "Real", "train", seed=1)
+    for index in (0, 4, 7, 123):
+        assert all(torch.equal(x, y) for x, y in zip(a[index], b[index]))
+    assert not torch.equal(a[0].points, a[len(a)].points)  # same item, next draw: new randomness
+    c = PoseDataset(root, "Real", "train", seed=2)
+    assert not torch.equal(a[0].points, c[0].points)
+
+
+def test_loader_with_workers_equals_single_process(prepared_tree):
+    root = prepared_tree[0]
+    ds = PoseDataset(root, "Real", "train", seed=5)
+    sampler = MixedSourceSampler([len(ds)], [1.0], num_samples=8, seed=9)
+    serial = [ds[i] for i in sampler]
+    batches = list(DataLoader(ds, batch_size=4, sampler=sampler, num_workers=2))
+    points = torch.cat([b.points for b in batches])
+    assert torch.equal(points, torch.stack([s.points for s in serial]))
+
+
+def test_mixed_sampler_proportions_determinism_and_resume(prepared_tree):
+    sampler = MixedSourceSampler([30, 10], (0.75, 0.25), num_samples=4000, seed=4)
+    indices = np.array(list(sampler))
+    items = indices % 40
+    assert abs((items < 30).mean() - 0.75) < 0.03
+    assert np.array_equal(indices, np.array(list(MixedSourceSampler([30, 10], num_samples=4000, seed=4))))
+    resumed = list(MixedSourceSampler([30, 10], num_samples=4000, seed=4, start=1234))
+    assert np.array_equal(resumed, indices[1234:]) and len(resumed) == 4000 - 1234
+    with pytest.raises(ValueError, match="no items"):
+        MixedSourceSampler([0, 10], num_samples=5)
+    root = prepared_tree[0]
+    camera = PoseDataset(root, "CAMERA", "train", mean_size_source="real")
+    real = PoseDataset(root, "Real", "train")
+    mixed = MixedDataset([camera, real])
+    assert len(mixed) == len(camera) + len(real)
+    s = mixed[0]
+    assert int(s.category) == 3 and s.symmetry.tolist() == [1, 1, 1, 1]  # CAMERA keeps symmetry (bug 2 fixed)
+    assert torch.equal(mixed[len(mixed) + 1].points, real.sample(0, 1).points)
+
+
+def test_synthetic_dataset_is_the_real_layout(prepared_tree):
+    assert len(synthetic_dataset(prepared_tree[0])) == 5
+
+
+def test_instances_without_enough_depth_excluded_at_index_time(prepared_tree, tmp_path):
+    root = tmp_path / "t"
+    shutil.copytree(prepared_tree[0], root)
+    path = root / "Real" / "train" / "scene_1" / "0001_label.pkl"
+    label = pickle.loads(path.read_bytes())
+    label["depth_pixels"][0] = 10
+    path.write_bytes(pickle.dumps(label))
+    ds = PoseDataset(root, "Real", "train")
+    assert len(ds) == 4 and "pixels with depth" in ds.excluded[0][2]
+
+
+def test_wrong_root_names_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        PoseDataset(tmp_path / "nowhere")
+    (tmp_path / "x").mkdir()
+    with pytest.raises(FileNotFoundError, match="Real"):
+        EvalDataset(tmp_path / "x", use_gt_masks=True)
+
+
+def test_eval_from_gt_masks(prepared_tree):
+    root, truth, _ = prepared_tree
+    ds = EvalDataset(root, "real_test", use_gt_masks=True, seed=7)
+    frame = ds[0]
+    assert frame.points.shape == (2, 1028, 3) and frame.skipped == []
+    assert frame.gt_class_ids.tolist() == [1, 6] and frame.gt_RTs.shape == (2, 4, 4)
+    assert frame.symmetry[1].tolist() == [0, 1, 0, 0]  # mug at evaluation: handle assumed visible
+    assert torch.equal(frame.points, ds[0].points)
+
+
+def test_eval_from_detections_reports_skips_and_keeps_frame(prepared_tree, tmp_path):
+    root = prepared_tree[0]
+    from hspose.data.nocs import read_mask
+    from hspose.data.preprocess import bbox_from_mask
+
+    ids = read_mask(root / "Real" / "test" / "scene_1" / "0000_mask.png")
+    masks = np.stack([ids == 1, ids == 2, np.zeros_like(ids, dtype=bool)], -1).astype(np.uint8)
+    masks[0:3, 0:3, 2] = 1  # a detection on background: no depth
+    det = {
+        "pred_class_ids": np.array([1, 6, 3]),
+        "pred_scores": np.array([0.9, 0.8, 0.1]),
+        "pred_bboxes": np.stack([bbox_from_mask(masks[..., k] > 0) for k in range(3)]),
+        "pred_masks": masks,
+        "gt_class_ids": np.array([1, 6]),
+        "gt_RTs": np.stack([np.eye(4)] * 2),
+        "gt_scales": np.ones((2, 3)),
+        "gt_handle_visibility": np.array([1, 0]),
+    }
+    folder = tmp_path / "seg" / "REAL275"
+    folder.mkdir(parents=True)
+    (folder / "results_test_scene_1_0000.pkl").write_bytes(pickle.dumps(det))
+    frame = EvalDataset(root, "real_test", detections_dir=tmp_path / "seg", seed=0)[0]
+    assert frame.kept.tolist() == [0, 1] and frame.skipped[0][0] == 2 and "depth" in frame.skipped[0][1]
+    assert frame.pred_class_ids.tolist() == [1, 6, 3] and frame.gt_handle_visibility.tolist() == [1, 0]
+    assert frame.category.tolist() == [0, 5]
+    with pytest.raises(ValueError, match="exactly one"):
+        EvalDataset(root, "real_test")

@@ -1,0 +1,132 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from hspose.cli import main as cli_main
+from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_meta
+from hspose.data.prepare import prepare
+
+
+def rotation_error_deg(a, b):
+    return np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1)))
+
+
+def test_labels_reproduce_truth_with_spd_keys_and_units(prepared_tree):
+    root, truth, manifest = prepared_tree
+    assert manifest["frames_dropped"] == [] and manifest["instances_dropped"] == []
+    mug_meta = read_mug_meta(root / "obj_models" / "mug_meta.pkl")
+    for rel, objects in truth.items():
+        source = "CAMERA" if rel.startswith("train/0") else "Real"
+        label = read_label(root / source / f"{rel}_label.pkl")
+        raw = __import__("pickle").loads((root / source / f"{rel}_label.pkl").read_bytes())
+        assert raw["bboxes"].dtype == np.int32 and raw["scales"].dtype == np.float32
+        assert raw["rotations"].dtype == np.float32 and isinstance(raw["model_list"], list)
+        assert sorted(label["instance_ids"].tolist()) == sorted(
+            o[0] for o in objects
+        )  # distractor (class 0) out
+        for inst, model, s, R, T in objects:
+            i = label["instance_ids"].tolist().index(inst)
+            assert label["model_list"][i] == model.name and label["class_ids"][i] == model.class_id
+            if model.class_id == 6:
+                shift, scale = mug_meta[model.name]
+                T, s = T - s * R @ shift, s / scale  # re-centred mug frame
+            assert rotation_error_deg(label["rotations"][i], R) < 1.0
+            # Real train: PnP refined with depth; test: the GT pickles; CAMERA: RANSAC on depth.
+            tolerance = 0.002
+            assert np.linalg.norm(label["translations"][i] - T) < tolerance
+            assert abs(label["scales"][i] / s - 1) < 0.01
+        if rel.startswith("test"):
+            assert raw["poses"].shape == (len(objects), 4, 4) and raw["size"].dtype == np.float64
+            pose = raw["poses"][0]
+            assert np.allclose(pose[:3, :3], raw["scales"][0] * raw["rotations"][0], atol=1e-5)
+    train = read_label(root / "Real" / "train" / "scene_1" / "0000_label.pkl")
+    hidden = read_label(root / "Real" / "train" / "scene_1" / "0001_label.pkl")
+    assert train["handle_visibility"][train["class_ids"].tolist().index(6)] == 1
+    assert hidden["handle_visibility"][hidden["class_ids"].tolist().index(6)] == 0
+
+
+def test_model_pickles_nocs_units_and_mug_meta(prepared_tree):
+    root = prepared_tree[0]
+    models = read_model_points(root / "obj_models" / "real_train.pkl")
+    assert set(models) == {"bottle_a_norm", "camera_a_norm", "mug_a_norm"}
+    for name, points in models.items():
+        assert points.shape == (1024, 3)
+        if name != "mug_a_norm":
+            assert abs(np.linalg.norm(np.ptp(points, axis=0)) - 1) < 0.02  # unit diagonal
+    mug = models["mug_a_norm"]
+    assert abs(np.linalg.norm(2 * np.abs(mug).max(0)) - 1) < 1e-6
+    shift, scale = read_mug_meta(root / "obj_models" / "mug_meta.pkl")["mug_a_norm"]
+    # Body axis at x = -0.01 m in the model; NOCS = metric / ‖extents‖: shift ≈ +0.01/‖e‖.
+    assert abs(shift[0] - 0.01 / np.linalg.norm([0.1, 0.1, 0.08])) < 0.01 and 0 < scale < 1
+    camera = read_model_points(root / "obj_models" / "camera_train.pkl")
+    assert list(camera) == ["0123abcd"]
+
+
+def test_lists_and_manifest(prepared_tree):
+    root = prepared_tree[0]
+    assert read_list(root / "Real" / "train_list.txt") == ["train/scene_1/0000", "train/scene_1/0001"]
+    assert read_list(root / "Real" / "test_list_all.txt") == ["test/scene_1/0000"]
+    assert read_list(root / "CAMERA" / "train_list.txt") == ["train/00000/0000"]
+    manifest = json.loads((root / "prepare_manifest.json").read_text())
+    assert manifest["splits"]["Real/train"] == {"frames": 2, "kept": 2}
+
+
+def test_bad_frames_are_recorded_and_prepare_goes_on(raw_tree, tmp_path):
+    root = tmp_path / "t"
+    shutil.copytree(raw_tree[0], root)
+    scene = root / "Real" / "train" / "scene_1"
+    data = (scene / "0000_mask.png").read_bytes()
+    (scene / "0000_mask.png").write_bytes(data[: len(data) // 3])  # truncated PNG
+    (scene / "0001_meta.txt").write_text("2 6 mug_a_norm\n")  # instance 3 unknown to meta
+    (root / "Real" / "test" / "scene_1" / "0000_depth.png").write_bytes(b"")  # empty / corrupt
+    manifest = prepare(root, progress=False, workers=2)
+    dropped = {d["frame"]: d["reason"] for d in manifest["frames_dropped"]}
+    assert "0000_mask.png" in dropped["Real/train/scene_1/0000"]
+    assert "0000_depth.png" in dropped["Real/test/scene_1/0000"]
+    unknown = [d for d in manifest["instances_dropped"] if d["frame"] == "Real/train/scene_1/0001"]
+    assert unknown == [
+        {"frame": "Real/train/scene_1/0001", "instance_id": 3, "reason": "mask id not in meta.txt"}
+    ]
+    assert read_list(root / "Real" / "train_list.txt") == ["train/scene_1/0001"]
+    assert read_list(root / "CAMERA" / "train_list.txt") == ["train/00000/0000"]
+    # Resume: a second run redoes nothing that is done (the journal), and the fixed frame is redone.
+    (scene / "0000_mask.png").write_bytes((raw_tree[0] / "Real/train/scene_1/0000_mask.png").read_bytes())
+    journal = root / ".hspose_prepare" / "shard-0-of-1.jsonl"
+    lines = journal.read_text().splitlines()
+    keep = [line for line in lines if json.loads(line)["frame"] != "train/scene_1/0000"]
+    journal.write_text("\n".join(keep) + "\n")
+    label_0001 = (scene / "0001_label.pkl").stat().st_mtime_ns
+    manifest = prepare(root, progress=False)
+    assert [d["frame"] for d in manifest["frames_dropped"]] == ["Real/test/scene_1/0000"]
+    assert read_list(root / "Real" / "train_list.txt") == ["train/scene_1/0000", "train/scene_1/0001"]
+    assert (scene / "0001_label.pkl").stat().st_mtime_ns == label_0001
+
+
+def test_shards_merge_to_the_single_run(raw_tree, prepared_tree, tmp_path):
+    root = tmp_path / "t"
+    shutil.copytree(raw_tree[0], root)
+    for i in range(2):
+        assert prepare(root, shard=(i, 2), progress=False)["mode"] == "shard"
+    manifest = prepare(root, merge=True, progress=False)
+    assert manifest["splits"] == prepared_tree[2]["splits"]
+    for rel in ("Real/train/scene_1/0000", "CAMERA/train/00000/0000"):
+        a, b = read_label(root / f"{rel}_label.pkl"), read_label(prepared_tree[0] / f"{rel}_label.pkl")
+        assert np.array_equal(a["rotations"], b["rotations"])  # seeded: bit-identical across shardings
+
+
+def test_preprocessed_tree_is_only_validated(prepared_tree, tmp_path, capsys):
+    root = tmp_path / "t"
+    shutil.copytree(prepared_tree[0], root, ignore=shutil.ignore_patterns("*_coord.png", ".hspose_prepare"))
+    assert cli_main(["prepare", "--root", str(root), "--no-progress"]) == 0
+    assert "0 problem" in capsys.readouterr().out
+    (root / "Real" / "train" / "scene_1" / "0001_label.pkl").write_bytes(b"junk")
+    assert cli_main(["prepare", "--root", str(root), "--no-progress"]) == 1
+    assert "0001_label.pkl" in capsys.readouterr().out
+
+
+def test_wrong_root(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a NOCS root"):
+        prepare(tmp_path, progress=False)
+    assert cli_main(["prepare", "--root", str(tmp_path / "missing")]) == 2

@@ -1,0 +1,191 @@
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import tiny_overrides
+
+from hspose.checkpoint import load_checkpoint
+from hspose.config import load_config
+from hspose.engine.train import Trainer, latest_checkpoint, train
+
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
+
+
+def hspose_cmd(*args):
+    return [sys.executable, "-m", "hspose.cli", *args]
+
+
+def assert_same_state(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_resume_after_sigkill_is_bit_exact(synthetic_root, tmp_path):
+    steps = 8
+    reference = train(load_config(None, tiny_overrides(synthetic_root, tmp_path / "straight", steps)))
+    assert reference["step"] == steps
+
+    out = tmp_path / "killed"
+    # hspose train needs a config file; an empty YAML gives the defaults, the overrides do the rest
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("{}\n")
+    args = sum((["--set", o] for o in tiny_overrides(synthetic_root, out, steps, **{"train.checkpoint_every": 3})), [])
+    proc = subprocess.Popen(hspose_cmd("train", str(empty), *args), env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (out / "checkpoints" / "step_0000003.pt").exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = latest_checkpoint(out)
+    assert killed_at is not None and int(killed_at.stem.split("_")[1]) < steps, "the run finished before the kill"
+
+    resumed = train(load_config(None, tiny_overrides(synthetic_root, out, steps, **{"train.checkpoint_every": 3})),
+                    resume=True)
+    assert resumed["step"] == steps
+    a = load_checkpoint(tmp_path / "straight" / "checkpoints" / f"step_{steps:07d}.pt")
+    b = load_checkpoint(out / "checkpoints" / f"step_{steps:07d}.pt")
+    assert_same_state(a["model"], b["model"])
+    slow_a = [s["slow_buffer"] for s in a["optimizer"]["state"].values() if "slow_buffer" in s]
+    slow_b = [s["slow_buffer"] for s in b["optimizer"]["state"].values() if "slow_buffer" in s]
+    assert slow_a and all(torch.equal(x, y) for x, y in zip(slow_a, slow_b))
+
+
+def test_sigterm_saves_a_checkpoint_and_exits(synthetic_root, tmp_path):
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("{}\n")
+    out = tmp_path / "run"
+    args = sum((["--set", o] for o in tiny_overrides(synthetic_root, out, 10_000, **{"train.checkpoint_every": 10_000})),
+               [])
+    proc = subprocess.Popen(hspose_cmd("train", str(empty), *args), env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (out / "metrics.jsonl").exists():
+        time.sleep(0.05)
+    while time.time() < deadline and (out / "metrics.jsonl").stat().st_size == 0:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    last = latest_checkpoint(out)
+    assert last is not None and 0 < load_checkpoint(last)["step"] < 10_000
+
+
+def test_non_finite_loss_is_skipped(synthetic_root, tmp_path):
+    trainer = Trainer(load_config(None, tiny_overrides(synthetic_root, tmp_path, 3)))
+    batch = next(iter(trainer.loader()))
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items() if v.is_floating_point()}
+    original = trainer.criterion.__call__
+
+    def poisoned(output, target):
+        terms = original(output, target)
+        terms["translation"] = terms["translation"] * float("nan")
+        return terms
+
+    trainer.criterion = poisoned
+    values, finite = trainer.train_step(batch)
+    assert not finite and math.isnan(values["total"]) and trainer.skipped_steps == 1 and trainer.step == 1
+    after = trainer.model.state_dict()
+    # parameters unchanged (BatchNorm running statistics do move in the forward)
+    for name, p in trainer.model.named_parameters():
+        assert torch.equal(p, before[name]), name
+    assert after is not None
+
+
+def test_resume_refuses_another_model(synthetic_root, tmp_path):
+    train(load_config(None, tiny_overrides(synthetic_root, tmp_path, 2)))
+    other = tiny_overrides(synthetic_root, tmp_path, 4, **{"model.preset": "A0"})
+    with pytest.raises(ValueError, match="another model configuration"):
+        Trainer(load_config(None, other), resume=True)
+
+
+@pytest.mark.slow
+def test_smoke_training_reduces_loss_and_pose_error(synthetic_root, tmp_path):
+    from hspose.checkpoint import load_model
+    from hspose.engine.evaluate import evaluate_model
+
+    steps = 60
+    overrides = tiny_overrides(synthetic_root, tmp_path, steps, **{
+        "train.batch_size": 4, "train.checkpoint_every": steps, "optim.lr": 3e-3, "optim.warmup_steps": 5,
+        "model.encoder_channels": "[16, 16, 32, 32, 32]", "model.head_hidden": "[64, 32, 32]"})
+    config = load_config(None, overrides)
+    train(config)
+    import json
+
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    first = sum(r["total"] for r in records[:10]) / 10
+    last = sum(r["total"] for r in records[-10:]) / 10
+    assert last < 0.7 * first, (first, last)
+
+    def translation_error(checkpoint):
+        result = evaluate_model(load_model(checkpoint), config, detections=None, split="real_test")
+        errors = []
+        for frame in result["frames"]:
+            for t in frame["pred_RTs"][:, :3, 3]:
+                errors.append(min(((frame["gt_RTs"][:, :3, 3] - t) ** 2).sum(-1)) ** 0.5)
+        return sum(errors) / len(errors)
+
+    untrained = translation_error(tmp_path / "checkpoints" / "step_0000000.pt")
+    trained = translation_error(tmp_path / "checkpoints" / f"step_{steps:07d}.pt")
+    assert trained < 0.5 * untrained, (untrained, trained)
+
+
+def test_torchrun_two_processes_match_single_process(synthetic_root, tmp_path):
+    """One DDP step on 2 gloo ranks equals the single-process step over both ranks' samples."""
+    from hspose.data.datasets import MixedSourceSampler
+    from hspose.engine.train import _collate, _RankSampler
+
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("{}\n")
+    out = tmp_path / "ddp"
+    # no augmentation and no dropout: their per-rank draws would differ from a single process by design
+    extra = {"augment.p_box": 0, "augment.p_pose": 0, "augment.p_cage": 0, "augment.p_stretch": 0,
+             "model.head_dropout": 0.0, "train.checkpoint_every": 1}
+    overrides = tiny_overrides(synthetic_root, out, 1, **extra)
+    args = sum((["--set", o] for o in overrides), [])
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "hspose.cli",
+           "train", str(empty), *args]
+    done = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    ddp = load_checkpoint(out / "checkpoints" / "step_0000001.pt")
+    assert ddp["world_size"] == 2
+
+    # The reference: the same initial model, each rank's half-batch forwarded on its own (BatchNorm
+    # statistics are per rank), gradients averaged as DDP's all-reduce does, then one step.
+    config = load_config(None, tiny_overrides(synthetic_root, tmp_path / "single", 1, **extra))
+    trainer = Trainer(config)
+    dataset = trainer.loader().dataset
+    base = MixedSourceSampler(dataset.sizes, [1.0], num_samples=2 * config.train.batch_size, seed=config.seed)
+    grads = None
+    trainer.model.train()
+    for rank in range(2):
+        indices = list(_RankSampler(base, config.train.batch_size, rank, 2, 0, 1))
+        batch = _collate([dataset[i] for i in indices])
+        generator = torch.Generator().manual_seed(config.seed + 2)
+        output = trainer.model(batch.points, batch.category, generator=generator)
+        loss = torch.stack(list(trainer.criterion(output, batch).values())).sum()
+        rank_grads = torch.autograd.grad(loss, list(trainer.model.parameters()))
+        grads = rank_grads if grads is None else [a + b for a, b in zip(grads, rank_grads)]
+    for p, g in zip(trainer.model.parameters(), grads):
+        p.grad = g / 2
+    torch.nn.utils.clip_grad_norm_(trainer.model.parameters(), config.optim.grad_clip)
+    trainer.optimizer.step()
+    for name, p in trainer.model.named_parameters():
+        torch.testing.assert_close(ddp["model"][name], p.detach(), rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_train_cli_errors(tmp_path):
+    from hspose.cli import main
+
+    assert main(["train", str(tmp_path / "missing.yaml")]) == 2
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: {stepz: 3}\n")
+    assert main(["train", str(bad)]) == 2
+    assert Path(tmp_path).exists()
