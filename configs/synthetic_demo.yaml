@@ -7,6 +7,7 @@ model:
   preset: D0
   encoder_channels: [32, 32, 64, 64, 128]
   head_hidden: [128, 64, 64]
+  head_dropout: 0.0
 data: {root: runs/demo/data, sources: [Real], workers: 1}
 train:
   steps: 300
@@ -16,5 +17,6 @@ train:
   log_every: 10
   threads: 2
   tensorboard: true
+  precise_bn_batches: 10
 optim: {lr: 0.001, warmup_steps: 20}
 eval: {split: real_test, detections: runs/demo/data/segmentation_results, seed: 1677483078}

@@ -75,6 +75,10 @@ class TrainConfig:
     threads: int | None = None             # torch intra-op threads (default: cores minus loader workers)
     amp: str | None = None                 # None | "bf16" | "fp16" (GPU only)
     tensorboard: bool = True
+    # Recompute the BatchNorm running statistics with the final weights over this many training
+    # batches before the last checkpoint ("precise BN"). Short runs with large steps otherwise
+    # evaluate with statistics that lag far behind the weights; the paper schedule needs none.
+    precise_bn_batches: int = 0
 
 
 @dataclass

@@ -146,3 +146,23 @@ def test_mask_noise_changes_only_the_border_band():
 
 def test_window_crop_is_the_window():
     assert window_crop((10, 90, 20, 100)) == Crop(60.0, 50.0, 80.0)
+
+
+def test_outlier_mixing_counts_and_membership():
+    import numpy as np
+
+    from hspose.data.preprocess import mix_outliers
+
+    rng = np.random.default_rng(0)
+    inside = rng.normal(size=(500, 3)).astype(np.float32)
+    background = rng.normal(size=(300, 3)).astype(np.float32) + 10.0
+    cloud = mix_outliers(inside, background, 0.3, 1028, rng)
+    assert cloud.shape == (1028, 3)
+    assert int((cloud[:, 0] > 5).sum()) == round(0.3 * 1028)
+    # no background at all: the cloud stays clean rather than failing
+    clean = mix_outliers(inside, background[:0], 0.3, 1028, rng)
+    assert (clean[:, 0] < 5).all()
+    import pytest
+
+    with pytest.raises(ValueError, match="outlier ratio"):
+        mix_outliers(inside, background, 1.0, 1028, rng)

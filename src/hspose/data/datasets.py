@@ -408,6 +408,7 @@ class EvalDataset(Dataset):
         intrinsics: Intrinsics | None = None,
         mean_size_source: str = "real",
         list_file=None,
+        outlier_ratio: float = 0.0,
     ):
         if split not in self.SPLITS:
             raise ValueError(f"split must be one of {sorted(self.SPLITS)}, got {split!r}")
@@ -425,6 +426,9 @@ class EvalDataset(Dataset):
                 raise FileNotFoundError(f"detections folder not found: {self.detections_dir}")
         self.num_points, self.seed, self.min_points = int(num_points), int(seed), int(min_points)
         self.depth_scale = float(depth_scale)  # depth units per metre (NOCS PNGs: mm)
+        if not 0.0 <= outlier_ratio < 1.0:
+            raise ValueError(f"outlier_ratio must be in [0, 1), got {outlier_ratio}")
+        self.outlier_ratio = float(outlier_ratio)  # background share of every cloud (noise study)
         self.intrinsics = intrinsics or intrinsics_for(self.root, self.source)
         self.mean_sizes = mean_size_table(mean_size_source)
         list_path = (
@@ -472,6 +476,7 @@ class EvalDataset(Dataset):
             rng,
             min_points=self.min_points,
             depth_scale=self.depth_scale,
+            outlier_ratio=self.outlier_ratio,
         )
         if "gt_RTs" in gt_source and "gt_class_ids" in gt_source:
             gt = gt_source

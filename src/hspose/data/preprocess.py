@@ -266,6 +266,23 @@ def object_points(
     return sample_points(points, num_points, rng)
 
 
+def mix_outliers(object_cloud: np.ndarray, background_cloud: np.ndarray, ratio: float, num_points: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """The supplementary's noise study: ``round(ratio·N)`` background points and the rest object points.
+
+    Both parts are sampled like any cloud (random subset, or tiling when too few); without any
+    background point in the crop the cloud stays clean.
+    """
+    if not 0.0 <= ratio < 1.0:
+        raise ValueError(f"outlier ratio must be in [0, 1), got {ratio}")
+    outliers = int(round(ratio * num_points)) if len(background_cloud) else 0
+    parts = [sample_points(object_cloud, num_points - outliers, rng)]
+    if outliers:
+        parts.append(sample_points(background_cloud, outliers, rng))
+    cloud = np.concatenate(parts, axis=0)
+    return cloud[rng.permutation(len(cloud))]
+
+
 def frame_object_points(
     depth_mm: np.ndarray,
     K,
@@ -276,12 +293,15 @@ def frame_object_points(
     *,
     min_points: int = 2,
     depth_scale: float = 1000.0,
+    outlier_ratio: float = 0.0,
 ):
     """Evaluation / inference input of every object of one frame.
 
     Args:
         depth_mm: (H, W) depth; masks: (M, H, W) bool; bboxes: (M, 4) y1x1y2x2 or None (from the masks).
         min_points: fewer valid crop pixels skips the object (the official evaluation needs 2).
+        outlier_ratio: share of each cloud drawn from the crop's background pixels with depth
+            (everything outside the object's mask), for the noise-resistance study.
     Returns:
         points (M', N, 3) float32, kept_indices (M',) int64, skipped: list of (index, reason).
     """
@@ -319,6 +339,10 @@ def frame_object_points(
         except NotEnoughPoints as error:
             skipped.append((index, f"too few points with depth: {error}"))
             continue
+        if outlier_ratio:
+            inside = crop_points(depth_mm, masks[index], K, crop, depth_scale=depth_scale)
+            background = crop_points(depth_mm, ~masks[index], K, crop, depth_scale=depth_scale)
+            cloud = mix_outliers(inside, background, outlier_ratio, num_points, rng)
         clouds.append(cloud)
         kept.append(index)
     points = np.stack(clouds) if clouds else np.zeros((0, num_points, 3), dtype=np.float32)

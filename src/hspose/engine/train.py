@@ -273,6 +273,33 @@ class Trainer:
         values["total"] = float(loss.detach())
         return values, finite
 
+    @torch.no_grad()
+    def recompute_batch_norm(self, num_batches: int) -> None:
+        """Precise BN: running statistics = the plain average over ``num_batches`` fresh batches."""
+        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        if not norms or num_batches <= 0:
+            return
+        dataset, probabilities = build_datasets(self.config)
+        batch = self.config.train.batch_size
+        # positions past the end of training: samples no training step has drawn
+        first = self.config.train.steps * self.world * batch
+        sampler = MixedSourceSampler(dataset.sizes, probabilities, num_samples=first + num_batches * batch,
+                                     seed=self.config.seed, start=first)
+        loader = DataLoader(dataset, batch_size=batch, sampler=sampler, num_workers=self.config.data.workers,
+                            collate_fn=_collate, generator=torch.Generator().manual_seed(self.config.seed + 4))
+        momenta = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative moving average
+        self.model.train()
+        generator = torch.Generator().manual_seed(self.config.seed + 5)
+        for samples in loader:
+            samples = _to_device(samples, self.device)
+            self.model(samples.points, samples.category, generator=generator)
+        for m, momentum in zip(norms, momenta):
+            m.momentum = momentum
+        log.info("BatchNorm statistics recomputed over %d batches", num_batches)
+
     # ------------------------------------------------------------------ the loop
     def _on_signal(self, signum, frame):
         self._stop_signal = signum
@@ -323,6 +350,8 @@ class Trainer:
                         writer.add_scalar("train/samples_per_s", samples_per_s, self.step)
                 if self.config.eval.every and self.step % self.config.eval.every == 0:
                     self._validate(writer)
+                if self.step == cfg.steps and cfg.precise_bn_batches:
+                    self.recompute_batch_norm(cfg.precise_bn_batches)
                 if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or self._stop_signal:
                     self.save()
                 if self._stop_signal:

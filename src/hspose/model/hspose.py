@@ -113,6 +113,14 @@ class HSPose(nn.Module):
         self.rot_y_head = PooledRegressionHead(feat, 4, **head)
         self.rot_x_head = PooledRegressionHead(feat, 4, **head)
         self.ts_head = PooledRegressionHead(feat + 3, 6, **head)
+        # Start near the prior "centre = centroid of the cloud, size = category mean": residuals
+        # begin at ~mm instead of ±0.3 m. Ranger's gradient centralisation removes the
+        # uniform-shift direction of a layer fed by ReLU outputs, so a random initial offset
+        # decays only through the bias (the official default init leaves that to its 225k
+        # steps). Scaled, not zeroed, so every layer below still gets a gradient at step 0.
+        with torch.no_grad():
+            self.ts_head.conv4.weight.mul_(0.01)
+            self.ts_head.conv4.bias.zero_()
         # Training-only branches: always built, so train and eval share one set of parameters.
         self.point_mlp = PointMLP(feat, (512, 512, 256))
         self.recon_head = ReconstructionHead(256, 128)

@@ -1,0 +1,263 @@
+"""The synthetic benchmark study: the paper's ablation rows, outlier robustness and neighbour counts.
+
+    python benchmarks/study_synthetic.py [--out runs/study] [--steps 300] [--rows A0 B0 B1 B2 D0 E0]
+
+1. one synthetic dataset (``hspose synth`` + ``hspose prepare``), the same for every row;
+2. every row trained with configs/study_synthetic.yaml, only ``model.preset`` changing (same data,
+   budget and seed);
+3. every row evaluated with several evaluation seeds (mean ± std) on the held-out test split with
+   the generator's imperfect detections;
+4. the outlier-ratio sweep (background points mixed into every input cloud) for A0 and D0;
+5. the neighbour-number study: inference speed of the full-size network for RF-F = ORL = k
+   (accuracy only for the k of the trained rows: D0 = 10, E0 = 20);
+6. ``docs/results-synthetic.md`` with the tables, the robustness plot, wall times and commands.
+
+Every stage is resumable (training resumes, finished rows are skipped); run it in the background
+with its log in a file: ``nohup python benchmarks/study_synthetic.py > runs/study.log 2>&1 &``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import torch  # noqa: E402
+
+from hspose.checkpoint import load_model  # noqa: E402
+from hspose.config import load_config  # noqa: E402
+from hspose.data.prepare import prepare  # noqa: E402
+from hspose.engine.evaluate import evaluate_model, summarize_seeds  # noqa: E402
+from hspose.engine.train import latest_checkpoint, train  # noqa: E402
+from hspose.evaluation.plots import plot_metric_vs_outlier_ratio  # noqa: E402
+from hspose.model.hspose import HSPose, HSPoseConfig  # noqa: E402
+from hspose.synth import generate_dataset  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+METRICS = ("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm", "2cm", "5°")
+# HS-Pose paper, Table 4 (REAL275 ablation), same columns as METRICS, and FPS on an RTX 3090.
+PAPER = {
+    "A0": (84.2, 83.0, 64.4, 32.0, 42.9, 55.0, 73.3, 69.7, 44.7, 69),
+    "B0": (84.2, 82.2, 73.1, 36.4, 45.1, 62.2, 76.7, 75.6, 47.4, 66),
+    "B1": (84.2, 82.8, 67.7, 38.9, 52.3, 62.1, 81.8, 71.7, 56.1, 65),
+    "B2": (84.1, 82.0, 72.0, 42.7, 53.7, 63.4, 79.2, 75.7, 57.0, 64),
+    "C0": (84.1, 81.7, 73.4, 43.7, 54.8, 65.7, 81.6, 75.7, 58.5, 62),
+    "C1": (84.2, 81.7, 74.8, 44.3, 54.5, 66.9, 81.8, 77.3, 58.1, 62),
+    "D0": (84.2, 82.1, 74.7, 46.5, 55.2, 68.6, 82.7, 78.2, 58.2, 50),
+    "E0": (84.3, 82.8, 75.3, 46.2, 56.1, 68.9, 84.1, 77.8, 59.1, 38),
+}
+ROW_NAMES = {"A0": "GPV-Pose (baseline)", "B0": "A0 + STE", "B1": "A0 + RF-F", "B2": "A0 + STE + RF-F",
+             "C0": "B2 + average-pool context", "C1": "B2 + max-pool context", "D0": "B2 + ORL (full, k=10)",
+             "E0": "D0 with k=20"}
+
+
+def stage(name):
+    print(f"\n=== {name} === {time.strftime('%H:%M:%S')}", flush=True)
+    return time.perf_counter()
+
+
+def row_config(args, row):
+    return load_config(ROOT / "configs" / "study_synthetic.yaml", [
+        f"model.preset={row}", f"train.steps={args.steps}", f"data.root={args.out / 'data'}",
+        f"train.out_dir={args.out / 'train' / row}", f"eval.detections={args.out / 'data' / 'segmentation_results'}"])
+
+
+def neighbour_speed(ks, batch, rounds=3):
+    torch.set_num_threads(2)
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(batch, 1028, 3, generator=g) * torch.tensor([0.06, 0.1, 0.06]) + torch.tensor([0, 0, 0.8])
+    category = torch.randint(0, 6, (batch,), generator=g)
+    out = {}
+    for k in ks:
+        model = HSPose(HSPoseConfig.preset("D0", num_neighbors=k, context_neighbors=k)).eval()
+        times = []
+        with torch.inference_mode():
+            model(points, category, generator=torch.Generator().manual_seed(0))
+            for _ in range(rounds):
+                start = time.perf_counter()
+                model(points, category, generator=torch.Generator().manual_seed(0))
+                times.append(time.perf_counter() - start)
+        out[k] = batch / statistics.median(times)
+    return out
+
+
+def fmt(stats, row="mean"):
+    return " | ".join(f"{stats[row][m][0]:.1f} ± {stats[row][m][1]:.1f}" for m in METRICS)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "study")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--rows", nargs="+", default=["A0", "B0", "B1", "B2", "D0", "E0"])
+    parser.add_argument("--train-frames", type=int, default=400)
+    parser.add_argument("--test-frames", type=int, default=60)
+    parser.add_argument("--data-seed", type=int, default=7)
+    parser.add_argument("--eval-seeds", type=int, default=3)
+    parser.add_argument("--outlier-rows", nargs="+", default=["A0", "D0"])
+    parser.add_argument("--outlier-ratios", nargs="+", type=float, default=[0.0, 0.1, 0.2, 0.3, 0.4])
+    parser.add_argument("--neighbors", nargs="+", type=int, default=[3, 5, 10, 20, 30, 40])
+    parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results-synthetic.md")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results_path = args.out / "study.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    results["command"] = " ".join([Path(sys.executable).name, *sys.argv])
+    results.setdefault("wall_s", {})
+
+    def save():
+        results_path.write_text(json.dumps(results, indent=2, ensure_ascii=False))
+
+    start = stage(f"data: {args.train_frames} train + {args.test_frames} test frames, seed {args.data_seed}")
+    generate_dataset(args.out / "data", args.train_frames, args.test_frames, args.data_seed, workers=2, progress=True)
+    prepare(args.out / "data", workers=2)
+    results["wall_s"]["data"] = results["wall_s"].get("data") or time.perf_counter() - start
+    save()
+
+    rows = results.setdefault("rows", {})
+    for row in args.rows:
+        config = row_config(args, row)
+        last = latest_checkpoint(config.train.out_dir)
+        if not (last and last.name == f"step_{args.steps:07d}.pt"):
+            start = stage(f"train {row} ({ROW_NAMES[row]}), {args.steps} steps")
+            train(config, resume=True)
+            results["wall_s"][f"train_{row}"] = time.perf_counter() - start
+        if row not in rows:
+            start = stage(f"evaluate {row} with {args.eval_seeds} seeds")
+            model = load_model(latest_checkpoint(config.train.out_dir))
+            summaries, speed = [], None
+            for s in range(args.eval_seeds):
+                run = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
+                                     seed=config.eval.seed + s)
+                summaries.append(run["metrics"].summary())
+                speed = speed or run["speed"]
+            rows[row] = {"stats": summarize_seeds(summaries), "speed": speed,
+                         "parameters": sum(p.numel() for p in model.parameters())}
+            results["wall_s"][f"evaluate_{row}"] = time.perf_counter() - start
+        save()
+
+    outliers = results.setdefault("outliers", {})
+    for row in args.outlier_rows:
+        if row in outliers or row not in args.rows:
+            continue
+        start = stage(f"outlier sweep {row}: {args.outlier_ratios}")
+        config = row_config(args, row)
+        model = load_model(latest_checkpoint(config.train.out_dir))
+        outliers[row] = {str(r): evaluate_model(model, config, split="real_test", detections=config.eval.detections,
+                                                outlier_ratio=r).__getitem__("metrics").summary()["mean"]
+                         for r in args.outlier_ratios}
+        results["wall_s"][f"outliers_{row}"] = time.perf_counter() - start
+        save()
+    image_dir = args.docs.parent / "images"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    if outliers:
+        plot_metric_vs_outlier_ratio({r: {float(k): v for k, v in c.items()} for r, c in outliers.items()},
+                                     ["IoU50", "IoU75", "5°5cm", "10°5cm", "10°10cm", "5cm"],
+                                     image_dir / "study_outlier_robustness.png")
+
+    if "neighbors" not in results:
+        start = stage(f"neighbour-number speed study: k = {args.neighbors}")
+        results["neighbors"] = {str(b): {str(k): v for k, v in neighbour_speed(args.neighbors, b).items()}
+                                for b in (1, 8)}
+        results["wall_s"]["neighbors"] = time.perf_counter() - start
+        save()
+    write_docs(args, results)
+    print(f"\nwrote {args.docs} and {results_path}")
+
+
+def write_docs(args, results):
+    rows = results["rows"]
+    lines = [
+        "# Synthetic benchmark study",
+        "",
+        "Produced by `benchmarks/study_synthetic.py` (the numbers below are the ones it printed into "
+        f"`{results_path_rel(args)}`). Command: `{results['command']}`.",
+        "",
+        "## Setup",
+        f"- Data: `hspose synth` with seed {args.data_seed}: {args.train_frames} training frames and "
+        f"{args.test_frames} held-out test frames (disjoint object instances), REAL275 intrinsics, sensor noise on; "
+        "`hspose prepare` made the labels. Test inputs come from the generator's imperfect Mask R-CNN-like "
+        "detections.",
+        f"- Training: configs/study_synthetic.yaml for every row, only `model.preset` changes: the paper's "
+        f"architecture with narrow channels (encoder 32/32/64/64/128, heads 128/64/64), {args.steps} steps of "
+        "batch 8, Ranger lr 1e-3 with the flat-cosine schedule, the official augmentation, no dropout, "
+        "BatchNorm statistics recomputed at the end (precise BN), training seed 1677330429, 2 CPU threads.",
+        f"- Evaluation: NOCS metric (legacy IoU, as papers report), mean ± std over {args.eval_seeds} evaluation "
+        "seeds (point sampling and pooling keep-sets), AP in percent.",
+        "",
+        "## Ablation rows",
+        "",
+        "| row | method | " + " | ".join(METRICS) + " |",
+        "|---|---|" + "---|" * len(METRICS),
+    ]
+    for row, data in rows.items():
+        lines.append(f"| {row} | {ROW_NAMES[row]} | {fmt(data['stats'])} |")
+    lines += ["", "The paper's REAL275 ablation (Table 4), for comparison:", "",
+              "| row | " + " | ".join(METRICS) + " | FPS (RTX 3090) |", "|---|" + "---|" * (len(METRICS) + 1)]
+    for row in rows:
+        lines.append(f"| {row} | " + " | ".join(str(v) for v in PAPER[row]) + " |")
+    lines += ["", "### Which rows move the same way as in the paper",
+              "For every row and metric: the sign of its difference to A0 here and in the paper "
+              "(`=` same direction, `≠` opposite, `·` a change smaller than one standard deviation here).", "",
+              "| row | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
+    base = rows.get("A0")
+    if base:
+        for row, data in rows.items():
+            if row == "A0":
+                continue
+            cells = []
+            for i, m in enumerate(METRICS):
+                ours = data["stats"]["mean"][m][0] - base["stats"]["mean"][m][0]
+                noise = max(data["stats"]["mean"][m][1], base["stats"]["mean"][m][1])
+                paper = PAPER[row][i] - PAPER["A0"][i]
+                if abs(ours) <= noise or ours == 0:
+                    cells.append("·")
+                else:
+                    cells.append("=" if (ours > 0) == (paper > 0) else "≠")
+            lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    if results.get("outliers"):
+        lines += ["", "## Outlier robustness", "",
+                  "Background points of the detection window mixed into every input cloud at the given ratio "
+                  "(the supplementary's study), evaluation seed 1677483078.", "",
+                  "![outlier robustness](images/study_outlier_robustness.png)", "",
+                  "| row | ratio | IoU50 | IoU75 | 5°5cm | 10°5cm | 10°10cm | 5cm |", "|---|---|---|---|---|---|---|---|"]
+        for row, curve in results["outliers"].items():
+            for ratio, m in curve.items():
+                lines.append(f"| {row} | {float(ratio):.1f} | " + " | ".join(
+                    f"{100 * m[k]:.1f}" for k in ("IoU50", "IoU75", "5°5cm", "10°5cm", "10°10cm", "5cm")) + " |")
+    if results.get("neighbors"):
+        ks = list(next(iter(results["neighbors"].values())))
+        lines += ["", "## Neighbour number (RF-F = ORL = k): inference speed",
+                  "Full-size network (1028 points, 9.7 M parameters), hspose inference path, 2 CPU threads, "
+                  "objects per second (median of 3). Accuracy for k = 10 and 20 is rows D0 and E0 above; the "
+                  "other counts were not trained within this study's budget.", "",
+                  "| batch | " + " | ".join(f"k={k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
+        for batch, speeds in results["neighbors"].items():
+            lines.append(f"| {batch} | " + " | ".join(f"{speeds[k]:.2f}" for k in ks) + " |")
+    lines += ["", "## Wall times (this 2-core machine, shared)", ""]
+    lines += [f"- {k}: {v / 60:.1f} min" for k, v in results["wall_s"].items()]
+    lines += ["", "## Reproduce", "", "```", "make setup",
+              f".venv/bin/python benchmarks/study_synthetic.py --steps {args.steps} --rows {' '.join(args.rows)}",
+              "```", ""]
+    notes = args.docs.with_suffix(".notes.md")
+    if notes.is_file():
+        lines += [notes.read_text()]
+    args.docs.write_text("\n".join(lines))
+
+
+def results_path_rel(args):
+    try:
+        return str((args.out / "study.json").relative_to(ROOT))
+    except ValueError:
+        return str(args.out / "study.json")
+
+
+if __name__ == "__main__":
+    main()
