@@ -227,7 +227,8 @@ def write_docs(args, results):
                   "Background points of the detection window mixed into every input cloud at the given ratio "
                   "(the supplementary's study), evaluation seed 1677483078.", "",
                   "![outlier robustness](images/study_outlier_robustness.png)", "",
-                  "| row | ratio | IoU50 | IoU75 | 5°5cm | 10°5cm | 10°10cm | 5cm |", "|---|---|---|---|---|---|---|---|"]
+                  "| row | ratio | IoU50 | IoU75 | 5°5cm | 10°5cm | 10°10cm | 5cm |",
+                  "|---|---|---|---|---|---|---|---|"]
         for row, curve in results["outliers"].items():
             for ratio, m in curve.items():
                 lines.append(f"| {row} | {float(ratio):.1f} | " + " | ".join(

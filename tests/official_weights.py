@@ -15,6 +15,7 @@ from collections import OrderedDict
 from functools import lru_cache
 
 import torch
+
 from parity_data import PARITY_DIR
 
 # GPV-Pose's 3D-GC layers sum over the supports, so their weights are drawn with fan_in = C_in·S.

@@ -62,8 +62,8 @@ def test_sigterm_saves_a_checkpoint_and_exits(synthetic_root, tmp_path):
     empty = tmp_path / "empty.yaml"
     empty.write_text("{}\n")
     out = tmp_path / "run"
-    args = sum((["--set", o] for o in tiny_overrides(synthetic_root, out, 10_000, **{"train.checkpoint_every": 10_000})),
-               [])
+    overrides = tiny_overrides(synthetic_root, out, 10_000, **{"train.checkpoint_every": 10_000})
+    args = sum((["--set", o] for o in overrides), [])
     proc = subprocess.Popen(hspose_cmd("train", str(empty), *args), env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
