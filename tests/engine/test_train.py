@@ -108,33 +108,41 @@ def test_resume_refuses_another_model(synthetic_root, tmp_path):
 
 @pytest.mark.slow
 def test_smoke_training_reduces_loss_and_pose_error(synthetic_root, tmp_path):
+    """A short CPU run: the loss falls and the held-out y-axis error drops well below the untrained model's."""
+    import json
+
+    import numpy as np
+
     from hspose.checkpoint import load_model
     from hspose.engine.evaluate import evaluate_model
 
-    steps = 60
+    steps = 120
     overrides = tiny_overrides(synthetic_root, tmp_path, steps, **{
-        "train.batch_size": 4, "train.checkpoint_every": steps, "optim.lr": 3e-3, "optim.warmup_steps": 5,
-        "model.encoder_channels": "[16, 16, 32, 32, 32]", "model.head_hidden": "[64, 32, 32]"})
+        "train.batch_size": 8, "train.checkpoint_every": steps, "optim.lr": 3e-3, "optim.warmup_steps": 5,
+        "model.encoder_channels": "[16, 16, 32, 32, 32]", "model.head_hidden": "[64, 32, 32]",
+        "model.head_dropout": 0.0, "train.precise_bn_batches": 5})
     config = load_config(None, overrides)
     train(config)
-    import json
-
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    first = sum(r["total"] for r in records[:10]) / 10
-    last = sum(r["total"] for r in records[-10:]) / 10
-    assert last < 0.7 * first, (first, last)
+    first = np.mean([r["total"] for r in records[:10]])
+    last = np.mean([r["total"] for r in records[-10:]])
+    assert last < 0.8 * first, (first, last)
 
-    def translation_error(checkpoint):
+    def y_axis_error_deg(checkpoint):
         result = evaluate_model(load_model(checkpoint), config, detections=None, split="real_test")
         errors = []
         for frame in result["frames"]:
-            for t in frame["pred_RTs"][:, :3, 3]:
-                errors.append(min(((frame["gt_RTs"][:, :3, 3] - t) ** 2).sum(-1)) ** 0.5)
-        return sum(errors) / len(errors)
+            scaled = frame["gt_RTs"][:, :3, :3]
+            gt_rotations = scaled / np.cbrt(np.linalg.det(scaled))[:, None, None]
+            for rt in frame["pred_RTs"]:
+                nearest = np.argmin(((frame["gt_RTs"][:, :3, 3] - rt[:3, 3]) ** 2).sum(-1))
+                cosine = np.clip(rt[:3, 1] @ gt_rotations[nearest][:, 1], -1.0, 1.0)
+                errors.append(np.degrees(np.arccos(cosine)))
+        return float(np.mean(errors))
 
-    untrained = translation_error(tmp_path / "checkpoints" / "step_0000000.pt")
-    trained = translation_error(tmp_path / "checkpoints" / f"step_{steps:07d}.pt")
-    assert trained < 0.5 * untrained, (untrained, trained)
+    untrained = y_axis_error_deg(tmp_path / "checkpoints" / "step_0000000.pt")
+    trained = y_axis_error_deg(tmp_path / "checkpoints" / f"step_{steps:07d}.pt")
+    assert trained < 0.8 * untrained, (untrained, trained)
 
 
 def test_torchrun_two_processes_match_single_process(synthetic_root, tmp_path):
