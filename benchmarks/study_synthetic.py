@@ -100,6 +100,8 @@ def main(argv=None):
     parser.add_argument("--train-frames", type=int, default=400)
     parser.add_argument("--test-frames", type=int, default=60)
     parser.add_argument("--data-seed", type=int, default=7)
+    parser.add_argument("--frames-per-scene", type=int, default=5,
+                        help="views per tabletop layout (few, so the test split covers every category)")
     parser.add_argument("--eval-seeds", type=int, default=3)
     parser.add_argument("--outlier-rows", nargs="+", default=["A0", "D0"])
     parser.add_argument("--outlier-ratios", nargs="+", type=float, default=[0.0, 0.1, 0.2, 0.3, 0.4])
@@ -116,7 +118,8 @@ def main(argv=None):
         results_path.write_text(json.dumps(results, indent=2, ensure_ascii=False))
 
     start = stage(f"data: {args.train_frames} train + {args.test_frames} test frames, seed {args.data_seed}")
-    generate_dataset(args.out / "data", args.train_frames, args.test_frames, args.data_seed, workers=2, progress=True)
+    generate_dataset(args.out / "data", args.train_frames, args.test_frames, args.data_seed, workers=2, progress=True,
+                     frames_per_scene=args.frames_per_scene)
     prepare(args.out / "data", workers=2)
     results["wall_s"]["data"] = results["wall_s"].get("data") or time.perf_counter() - start
     save()
@@ -182,7 +185,8 @@ def write_docs(args, results):
         "",
         "## Setup",
         f"- Data: `hspose synth` with seed {args.data_seed}: {args.train_frames} training frames and "
-        f"{args.test_frames} held-out test frames (disjoint object instances), REAL275 intrinsics, sensor noise on; "
+        f"{args.test_frames} held-out test frames ({args.frames_per_scene} views per tabletop layout, disjoint "
+        "object instances), REAL275 intrinsics, sensor noise on; "
         "`hspose prepare` made the labels. Test inputs come from the generator's imperfect Mask R-CNN-like "
         "detections.",
         f"- Training: configs/study_synthetic.yaml for every row, only `model.preset` changes: the paper's "

@@ -51,7 +51,8 @@ def plot_training_curve(metrics_path: Path, out_path: Path) -> Path | None:
 
 
 def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 160,
-             test_frames: int = 30, seed: int = 0, workers: int = 2, overrides: list[str] | None = None) -> Path:
+             test_frames: int = 30, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
+             frames_per_scene: int = 5) -> Path:
     from hspose.checkpoint import load_model
     from hspose.data.prepare import prepare
     from hspose.engine.evaluate import evaluate_model, render_overlays
@@ -67,7 +68,9 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     timings = {}
 
     start = _stage(f"1/4 synthetic data: {train_frames} train + {test_frames} test frames → {data_dir}")
-    generate_dataset(data_dir, train_frames, test_frames, seed, workers=workers, progress=True)
+    # few views per layout, so that even a small test split covers every category
+    generate_dataset(data_dir, train_frames, test_frames, seed, workers=workers, progress=True,
+                     frames_per_scene=frames_per_scene)
     timings["synth_s"] = time.perf_counter() - start
 
     start = _stage("2/4 prepare (labels, model points, lists)")
