@@ -29,7 +29,6 @@ import contextlib
 import io
 import json
 import logging
-import os
 import tempfile
 import warnings
 from pathlib import Path
@@ -39,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from hspose.data.preprocess import NUM_POINTS
+from hspose.fileio import atomic_write_bytes
 from hspose.inference import draw_keep_sets, frame_generator
 
 __all__ = ["InferenceGraph", "ExportMismatch", "export_onnx", "default_tolerance", "compare_onnx", "random_clouds",
@@ -180,10 +180,6 @@ def export_onnx(model, path, num_points: int = NUM_POINTS, check_batches=(1, 8),
     if not worst < atol:
         raise ExportMismatch(f"onnxruntime differs from PyTorch by {worst:.3g} > {atol:g}; not writing {path}",
                              report)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_path = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp_path, path)
+    atomic_write_bytes(path, data)
     log.info("wrote %s (max |ONNX - PyTorch| = %.3g)", path, worst)
     return report

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from hspose.data.camera import load_depth, read_png
+from hspose.fileio import atomic_write
 
 __all__ = [
     "MetaEntry",
@@ -163,11 +164,7 @@ def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = ()):
 
 def write_pickle(path, data) -> None:
     """Write atomically (temporary file + rename) so an interrupted run never leaves a truncated file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump(data, f, protocol=pickle.HIGHEST_PROTOCOL)
-    tmp.replace(path)
+    atomic_write(path, lambda handle: pickle.dump(data, handle, protocol=pickle.HIGHEST_PROTOCOL), fsync=False)
 
 
 def read_label(path) -> dict:

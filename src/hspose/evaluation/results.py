@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from hspose.categories import NUM_CATEGORIES
+from hspose.fileio import atomic_write
 
 __all__ = ["REQUIRED_KEYS", "validate_frame", "save_frame_result", "load_frame_results"]
 
@@ -104,15 +104,7 @@ def save_frame_result(path: str | os.PathLike, frame: Mapping) -> Path:
     path = Path(path)
     validate_frame(frame, path.name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            pickle.dump(dict(frame), handle, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda handle: pickle.dump(dict(frame), handle, protocol=pickle.HIGHEST_PROTOCOL))
     return path
 
 

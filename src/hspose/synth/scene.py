@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hspose.categories import CATEGORY_NAMES
+from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 
 from .meshes import InstanceModel
 
@@ -29,34 +30,7 @@ __all__ = [
 MUG = CATEGORY_NAMES.index("mug")
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int = 640
-    height: int = 480
-
-    def scaled(self, width: int, height: int) -> Intrinsics:
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
-
-    def as_dict(self) -> dict:
-        return {
-            "fx": self.fx,
-            "fy": self.fy,
-            "cx": self.cx,
-            "cy": self.cy,
-            "width": self.width,
-            "height": self.height,
-        }
-
-
-INTRINSICS = {
-    "real": Intrinsics(591.0125, 590.16775, 322.525, 244.11084),
-    "camera": Intrinsics(577.5, 577.5, 319.5, 239.5),
-}
+INTRINSICS = {"real": REAL275, "camera": CAMERA25}
 
 
 @dataclass

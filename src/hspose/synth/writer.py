@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import pickle
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from hspose.fileio import atomic_write_bytes
 
 __all__ = [
     "atomic_write_bytes",
@@ -26,15 +27,6 @@ __all__ = [
     "encode_coord",
     "encode_mask",
 ]
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def png_bytes(array: np.ndarray, compress_level: int = 3) -> bytes:
@@ -51,19 +43,19 @@ def png_bytes(array: np.ndarray, compress_level: int = 3) -> bytes:
 
 
 def write_png(path: Path, array: np.ndarray, compress_level: int = 3) -> None:
-    atomic_write_bytes(path, png_bytes(array, compress_level))
+    atomic_write_bytes(path, png_bytes(array, compress_level), fsync=False)
 
 
 def write_pickle(path: Path, obj) -> None:
-    atomic_write_bytes(path, pickle.dumps(obj, protocol=4))
+    atomic_write_bytes(path, pickle.dumps(obj, protocol=4), fsync=False)
 
 
 def write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), fsync=False)
 
 
 def write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
+    atomic_write_bytes(path, text.encode(), fsync=False)
 
 
 def obj_text(vertices: np.ndarray, faces: np.ndarray) -> str:
