@@ -22,6 +22,7 @@ import re
 import signal
 import subprocess
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -267,7 +268,11 @@ class Trainer:
         else:
             self.skipped_steps += 1
             log.warning("step %d: non-finite loss, step skipped (%d so far)", self.step, self.skipped_steps)
-        self.scheduler.step()
+        with warnings.catch_warnings():
+            # a skipped first step calls the scheduler before any optimizer.step(): intended, the
+            # schedule follows the step count whether or not a step was applied
+            warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step()`")
+            self.scheduler.step()
         self.step += 1
         values = {k: float(v.detach()) for k, v in terms.items()}
         values["total"] = float(loss.detach())
