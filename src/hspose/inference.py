@@ -34,6 +34,7 @@ from hspose.categories import CATEGORY_NAMES, category_id
 from hspose.data.camera import CAMERA25, REAL275, Intrinsics
 from hspose.data.preprocess import NUM_POINTS, frame_object_points
 from hspose.ops.graph import random_subsample
+from hspose.seeding import frame_generator
 from hspose.structures import ObjectPose
 
 __all__ = [
@@ -76,12 +77,6 @@ class FramePoses(list):
 
     def __repr__(self) -> str:
         return f"FramePoses({list.__repr__(self)}, indices={self.indices}, skipped={self.skipped})"
-
-
-def frame_generator(seed: int, frame_index: int = 0) -> torch.Generator:
-    """The CPU generator of the pooling keep-sets of frame ``frame_index`` (evaluation uses the same)."""
-    state = np.random.SeedSequence([int(seed), int(frame_index), 1]).generate_state(1, dtype=np.uint64)[0]
-    return torch.Generator().manual_seed(int(state))
 
 
 def draw_keep_sets(generator: torch.Generator, num_points: int, rate: int = 4) -> tuple[torch.Tensor, torch.Tensor]:

@@ -17,7 +17,7 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(index)])
 
 
-def frame_generator(seed: int, index: int) -> torch.Generator:
+def frame_generator(seed: int, index: int = 0) -> torch.Generator:
     """torch CPU Generator for the random pooling keep-sets of frame ``index``."""
     state = np.random.SeedSequence([int(seed), int(index), 1]).generate_state(1, dtype=np.uint64)[0]
     return torch.Generator().manual_seed(int(state))
