@@ -197,3 +197,13 @@ def test_train_cli_errors(tmp_path):
     bad.write_text("train: {stepz: 3}\n")
     assert main(["train", str(bad)]) == 2
     assert Path(tmp_path).exists()
+
+
+def test_periodic_validation_and_tensorboard(synthetic_root, tmp_path):
+    overrides = tiny_overrides(synthetic_root, tmp_path, 2, **{"eval.every": 2, "eval.detections": "null",
+                                                              "train.tensorboard": "true"})
+    train(load_config(None, overrides))
+    log_text = (tmp_path / "train.log").read_text()
+    assert "validation at step 2" in log_text and "5°5cm" in log_text
+    events = list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
