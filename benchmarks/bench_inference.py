@@ -47,16 +47,32 @@ def run_official(model, points, category):
     return official_forward(model, points, category, torch.Generator().manual_seed(0))
 
 
+_MEMORY_PROBE = """
+import sys, torch
+sys.path.insert(0, {here!r})
+torch.set_num_threads(2)
+from bench_inference import HSPose, HSPoseConfig, make_inputs, {runner}
+
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1])
+
+model = HSPose(HSPoseConfig.preset({preset!r})).eval()
+points, category = make_inputs({batch})
+# Linux keeps the parent's RSS high-water mark across fork/exec: reset it (clear_refs 5),
+# so the peak below is this process's own.
+open("/proc/self/clear_refs", "w").write("5")
+before = status("VmRSS:")
+{runner}(model, points, category)
+print(status("VmHWM:") - before)
+"""
+
+
 def peak_memory_mb(preset, batch, impl):
-    """Max RSS of a fresh process that builds the model and runs one forward, minus its idle RSS."""
-    here = str(Path(__file__).parent)
+    """Peak resident memory of one forward above the process's resident memory before it (MB)."""
     runner = "run_ours" if impl == "ours" else "run_official"
-    code = (
-        f"import sys,resource,torch;sys.path.insert(0,{here!r});torch.set_num_threads(2);"
-        f"from bench_inference import *;m=HSPose(HSPoseConfig.preset({preset!r})).eval();p,c=make_inputs({batch});"
-        f"base=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss;{runner}(m,p,c);"
-        f"print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss-base)"
-    )
+    code = _MEMORY_PROBE.format(here=str(Path(__file__).parent), runner=runner, preset=preset, batch=batch)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return int(out.stdout.strip().splitlines()[-1]) / 1024
 
