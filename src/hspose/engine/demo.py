@@ -106,7 +106,8 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     if overlays:
         sections["Qualitative results (ground truth white, prediction green)"] = "\n".join(
             f"![{p.stem}](overlays/{p.name})" for p in overlays)
-    sections["Wall time of this run (stages already done are reused)"] = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
+    sections["Wall time of this run (stages already done are reused)"] = "\n".join(
+        f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
     sections["What this is"] = (
         f"A narrow HS-Pose ({config.model}) trained for {config.train.steps} steps of batch "
         f"{config.train.batch_size} on {train_frames} synthetic frames, evaluated on {test_frames} held-out frames "
