@@ -104,13 +104,14 @@ def compare_onnx(session, model, points: np.ndarray, category: np.ndarray, seed:
 
 
 def default_tolerance(config) -> float:
-    """1e-4 for position-only receptive fields; 1e-3 where kNN runs in feature space (RF-F).
+    """1e-4 for every preset.
 
-    Feature-space neighbours are chaotic at float rounding level: onnxruntime's and PyTorch's
-    matmuls round differently, a near-tied neighbour flips, and poses move by ~1e-4 (measured,
-    see the module docstring), while a wrong graph is off by far more than 1e-3.
+    The kNN ranks float64 distances with an index tie-break (``hspose.ops.knn``), so PyTorch and
+    onnxruntime pick the same neighbours on random clouds, feature space (RF-F) included: measured
+    worst differences 1.3e-6 (A0), 3.6e-5 (D0), 6.3e-6 (E0) at batch 1 and 8. ``config`` is kept
+    for callers that want a per-preset rule.
     """
-    return 1e-3 if config.receptive_field == "feature" else 1e-4
+    return 1e-4
 
 
 def build_onnx(model, num_points: int = NUM_POINTS, seed: int = 0) -> bytes:

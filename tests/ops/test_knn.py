@@ -72,3 +72,14 @@ def test_gather_gradient():
 def test_squared_distances_reference():
     x = torch.randn(2, 9, 4, dtype=torch.float64)
     torch.testing.assert_close(squared_distances(x), torch.cdist(x, x) ** 2)
+
+
+def test_exact_ties_go_to_the_lower_index():
+    # a tiled cloud: every point appears three times; each point's neighbours at distance 0 are its
+    # copies, and among equal distances the lower index comes first, whatever the runtime's top-k does
+    base = torch.randn(1, 10, 3)
+    points = torch.cat([base, base, base], dim=1)
+    idx = knn_indices(points, 2)
+    for i in range(30):
+        copies = sorted(j for j in (i % 10, i % 10 + 10, i % 10 + 20) if j != i)
+        assert idx[0, i].tolist() == copies

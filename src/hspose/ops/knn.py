@@ -19,6 +19,26 @@ def squared_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
     return inner + (x * x).sum(-1, keepdim=True) + (y * y).sum(-1).unsqueeze(1)
 
 
+def _ranking_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
+    """Squared distances for ranking neighbours: float64, exact ties broken by candidate index.
+
+    Feature-space kNN is chaotic at float32 rounding level (a one-ulp change flips near-tied
+    neighbours), and two runtimes (PyTorch, ONNX Runtime) round float32 matrix products
+    differently. In float64 their results agree far below any gap float32 inputs can hold, and
+    exact ties — duplicated points of tiled clouds, bit-identical pooled features — go to the lower
+    index in every runtime instead of to whatever each top-k happens to do.
+    """
+    x = x.double()
+    y = x if y is None else y.double()
+    distance = squared_distances(x, y)
+    # The expansion's rounding error scales with the squared norms, not with the distance: the
+    # tie-break step is 1e-13 of the largest squared norm, far above that error (~1e-15 of it)
+    # and far below any gap between float32 inputs that are not tied.
+    scale = (x * x).sum(-1).amax(-1) + (y * y).sum(-1).amax(-1)
+    step = (scale * 1e-13 + 1e-300).view(-1, 1, 1)
+    return distance + torch.arange(distance.shape[-1], dtype=distance.dtype, device=distance.device) * step
+
+
 def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
     """Indices of the k nearest neighbours of each point, the point itself excluded.
 
@@ -42,11 +62,11 @@ def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
     eye = torch.eye(n, dtype=torch.bool, device=points.device)
     if torch.compiler.is_exporting():
         # A Python loop over batch chunks would fix the batch size of an exported graph.
-        distance = squared_distances(points).masked_fill(eye, float("inf"))
+        distance = _ranking_distances(points).masked_fill(eye, float("inf"))
         return distance.topk(k, dim=-1, largest=False, sorted=True).indices
     out = []
     for start in range(0, points.shape[0], chunk_size):
-        distance = squared_distances(points[start:start + chunk_size])
+        distance = _ranking_distances(points[start:start + chunk_size])
         distance.masked_fill_(eye, float("inf"))
         out.append(distance.topk(k, dim=-1, largest=False, sorted=True).indices)
     return torch.cat(out, dim=0)
@@ -60,4 +80,4 @@ def knn_gather(features: Tensor, idx: Tensor) -> Tensor:
 
 def nearest_index(target: Tensor, source: Tensor) -> Tensor:
     """For each target point the index of its nearest source point: (B, N1, 3), (B, N2, 3) → (B, N1)."""
-    return squared_distances(target, source).argmin(dim=-1)
+    return _ranking_distances(target, source).argmin(dim=-1)
