@@ -43,7 +43,7 @@ def synthetic_batch(batch: int, seed: int = 0) -> PoseSample:
     points = local @ rotation.transpose(1, 2) + translation.unsqueeze(1)
     category = torch.randint(0, 6, (batch,), generator=g)
     symmetry = torch.zeros(batch, 4)
-    return PoseSample(points, category, rotation, translation, size, size.clone(), symmetry, torch.zeros(batch, 0, 3))
+    return PoseSample(points, category, rotation, translation, size, size.clone(), symmetry, local[:, :1024].clone())
 
 
 def make_runners(model, criterion, augmenter, optimizer, generator, aug_generator, batch):

@@ -271,7 +271,7 @@ class Trainer:
         with warnings.catch_warnings():
             # a skipped first step calls the scheduler before any optimizer.step(): intended, the
             # schedule follows the step count whether or not a step was applied
-            warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step()`")
+            warnings.filterwarnings("ignore", message=re.escape("Detected call of `lr_scheduler.step()`"))
             self.scheduler.step()
         self.step += 1
         values = {k: float(v.detach()) for k, v in terms.items()}
