@@ -91,3 +91,20 @@ def test_augmenter_seeded_and_consistent():
     assert torch.allclose(a.model_points.amax(1) - a.model_points.amin(1), a.size, atol=1e-5)
     none = Augmenter(0, 0, 0, 0)(s, torch.Generator().manual_seed(3))
     assert all(torch.allclose(x.float(), y.float()) for x, y in zip(none, s))
+
+
+def test_box_cage_without_model_points_is_a_clear_error():
+    import pytest
+    import torch
+
+    from hspose.data.augment import deform_box_cage
+    from hspose.structures import PoseSample
+
+    b = 2
+    sample = PoseSample(torch.randn(b, 16, 3), torch.tensor([1, 5]), torch.eye(3).expand(b, 3, 3),
+                        torch.zeros(b, 3), torch.full((b, 3), 0.1), torch.full((b, 3), 0.1), torch.zeros(b, 4),
+                        torch.zeros(b, 0, 3))
+    ones = torch.ones(b)
+    assert deform_box_cage(sample, ones, ones, torch.zeros(b, dtype=torch.bool)) is sample
+    with pytest.raises(ValueError, match="model points"):
+        deform_box_cage(sample, ones, ones, torch.ones(b, dtype=torch.bool))

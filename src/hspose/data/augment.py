@@ -97,9 +97,14 @@ def deform_box_cage(sample: PoseSample, up: Tensor, down: Tensor, apply: Tensor)
     get the same metric deformation and the new size is their extent (the official code mixed the
     NOCS-unit model with the metric height, network.md §7 bug 1).
     """
+    model = sample.model_points
+    if model.shape[1] == 0:
+        if bool(apply.any()):
+            raise ValueError("the box-cage deformation needs model points to size the deformed box; "
+                             "the batch has none (set p_cage=0 or provide model_points)")
+        return sample
     height = sample.size[:, 1].clamp_min(1e-9)
     local = _object_frame(sample.points, sample.rotation, sample.translation)
-    model = sample.model_points
     factor = _cage_factor(local[..., 1], height, up, down)
     model_factor = _cage_factor(model[..., 1], height, up, down)
     gate = apply[:, None]
