@@ -2,12 +2,12 @@
 
     python benchmarks/bench_inference.py [--presets A0 D0 E0] [--batches 1 32] [--rounds 3]
 
-For each preset and batch: checks that both implementations give the same poses on the same
-weights, then times them interleaved (official-style, ours, official-style, …) with 2 threads
-and reports the median of the rounds, objects/s and the ratio; peak memory (max RSS) of each is
-measured in a fresh subprocess. The baseline is ``official_style.py``: the official inference
-computation re-implemented literally (see its docstring). Only ratios from one run mean
-anything on a shared machine.
+For each preset and batch: checks that both implementations give the same poses on the same weights,
+then times them interleaved (official-style, ours, official-style, …) with 2 threads and reports the
+median of the rounds, objects/s and the ratio; the peak memory of each forward (VmHWM above the
+resident memory before it) is measured in a fresh subprocess. The baseline is ``official_style.py``:
+the official inference computation re-implemented literally (see its docstring). Only ratios from
+one run mean anything on a shared machine.
 """
 
 from __future__ import annotations

@@ -88,7 +88,6 @@ class EvalConfig:
     detections: str | None = None          # detection-results folder; None: ground-truth masks
     max_frames: int | None = None
     seed: int = 1677483078                 # the official REAL275 evaluation seed
-    batch_frames: int = 1
 
 
 @dataclass

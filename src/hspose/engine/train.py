@@ -134,6 +134,7 @@ class Trainer:
         torch.set_num_threads(threads)
         self.out_dir = Path(config.train.out_dir)
         self._stop_signal: int | None = None
+        self._datasets: tuple[MixedDataset, list[float]] | None = None
 
         seed = config.seed + self.rank
         random.seed(seed)
@@ -220,20 +221,30 @@ class Trainer:
         log.info("resumed from %s at step %d", path, self.step)
 
     # ------------------------------------------------------------------ data
+    def datasets(self) -> tuple[MixedDataset, list[float]]:
+        """The training sources, built once (building the index reads every label file)."""
+        if self._datasets is None:
+            self._datasets = build_datasets(self.config)
+        return self._datasets
+
+    def _data_loader(self, sampler: Sampler[int], seed_offset: int) -> DataLoader:
+        dataset, _ = self.datasets()
+        workers = self.config.data.workers
+        # Its own generator: creating an iterator draws a base seed, which must not come from the
+        # global RNG that dropout uses (a resumed run creates its iterator at another point).
+        generator = torch.Generator().manual_seed(self.config.seed + seed_offset)
+        return DataLoader(dataset, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
+                          collate_fn=_collate, generator=generator, pin_memory=self.device.type == "cuda",
+                          prefetch_factor=4 if workers else None, drop_last=True)
+
     def loader(self) -> DataLoader:
-        dataset, probabilities = build_datasets(self.config)
+        """Training batches from the current step on: this rank's share of the sample positions."""
+        dataset, probabilities = self.datasets()
         batch = self.config.train.batch_size
         total_positions = self.config.train.steps * self.world * batch
         base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
         sampler = _RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
-        workers = self.config.data.workers
-        # Its own generator: creating an iterator draws a base seed, which must not come from the
-        # global RNG that dropout uses (a resumed run creates its iterator at another point).
-        generator = torch.Generator().manual_seed(self.config.seed + 3 + self.rank)
-        return DataLoader(dataset, batch_size=batch, sampler=sampler, num_workers=workers, collate_fn=_collate,
-                          generator=generator,
-                          pin_memory=self.device.type == "cuda", persistent_workers=False,
-                          prefetch_factor=4 if workers else None, drop_last=True)
+        return self._data_loader(sampler, seed_offset=3 + self.rank)
 
     # ------------------------------------------------------------------ one step
     def train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
@@ -284,14 +295,13 @@ class Trainer:
         norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
         if not norms or num_batches <= 0:
             return
-        dataset, probabilities = build_datasets(self.config)
+        dataset, probabilities = self.datasets()
         batch = self.config.train.batch_size
         # positions past the end of training: samples no training step has drawn
         first = self.config.train.steps * self.world * batch
         sampler = MixedSourceSampler(dataset.sizes, probabilities, num_samples=first + num_batches * batch,
                                      seed=self.config.seed, start=first)
-        loader = DataLoader(dataset, batch_size=batch, sampler=sampler, num_workers=self.config.data.workers,
-                            collate_fn=_collate, generator=torch.Generator().manual_seed(self.config.seed + 4))
+        loader = self._data_loader(sampler, seed_offset=4)
         momenta = [m.momentum for m in norms]
         for m in norms:
             m.reset_running_stats()

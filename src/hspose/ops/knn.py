@@ -9,10 +9,9 @@ __all__ = ["squared_distances", "knn_indices", "knn_gather", "nearest_index"]
 
 
 def squared_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
-    """(B, N, M) squared Euclidean distances by the expansion |x|² - 2 x·y + |y|².
+    """(B, N, M) squared Euclidean distances by the expansion |x|² - 2 x·y + |y|² (the official form).
 
-    The expansion is the one the official code uses, in the same order of float32 operations,
-    so that near-tied feature-space neighbours break the same way.
+    Neighbour searches rank these in float64 with an index tie-break (:func:`_ranking_distances`).
     """
     y = x if y is None else y
     inner = -2.0 * torch.matmul(x, y.transpose(1, 2))
