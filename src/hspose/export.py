@@ -106,10 +106,12 @@ def compare_onnx(session, model, points: np.ndarray, category: np.ndarray, seed:
 def default_tolerance(config) -> float:
     """1e-4 for every preset.
 
-    The kNN ranks float64 distances with an index tie-break (``hspose.ops.knn``), so PyTorch and
-    onnxruntime pick the same neighbours on random clouds, feature space (RF-F) included: measured
-    worst differences 1.3e-6 (A0), 3.6e-5 (D0), 6.3e-6 (E0) at batch 1 and 8. ``config`` is kept
-    for callers that want a per-preset rule.
+    Both runtimes centre the cloud with the same float64-accumulated centroid
+    (:func:`hspose.ops.graph.cloud_centroid`) and rank float64 distances with an index tie-break
+    (``hspose.ops.knn``), so they pick the same neighbours — feature space (RF-F) and clouds from
+    quantised depth with exact duplicates included. Measured worst differences (full-size nets,
+    batch 1 and 8): random clouds 9.5e-7 (A0), 1.1e-6 (D0), 6.5e-6 (E0); tiled mm-grid clouds
+    7.7e-7, 2.5e-7, 1.0e-6. ``config`` is kept for callers that want a per-preset rule.
     """
     return 1e-4
 

@@ -61,18 +61,36 @@ def test_onnx_matches_pytorch_on_random_clouds(exported, batch):
         assert max(diff.values()) < 1e-4, (seed, diff)
 
 
+def _tiled_quantised_clouds(batch, seed=0):
+    """300 mm-grid points tiled to 1028: exact duplicates and exactly tied grid distances everywhere."""
+    rng = np.random.default_rng(seed)
+    base = np.round(rng.normal(size=(batch, 300, 3)) * [0.05, 0.05, 0.02] / 0.001) * 0.001 + [0.1, -0.05, 0.7]
+    tiled = np.concatenate([base] * 3 + [base[:, :128]], axis=1).astype(np.float32)
+    return tiled, (np.arange(batch) % 6).astype(np.int64)
+
+
 @pytest.mark.parametrize("batch", [1, 8])
 def test_onnx_matches_pytorch_on_depth_clouds(exported, scene, batch):
     """Clouds from a mm-quantised depth image hold exact duplicates (the 256x256 nearest crop repeats
-    pixels) and exactly tied grid distances; onnxruntime and PyTorch break those kNN ties differently,
-    so a few objects move by up to ~3e-3 (measured); most agree to ~1e-5."""
+    pixels) and exactly tied grid distances, whose kNN order a one-ulp change of the centred cloud
+    flips (rotation moves by ~1e-3). Both runtimes centre with the same float64-accumulated
+    centroid, so they see the same cloud bit for bit and agree to float32 rounding."""
     import onnxruntime
 
     session = onnxruntime.InferenceSession(str(exported["path"]), providers=["CPUExecutionProvider"])
-    points, category = _scene_clouds(scene, batch)
-    for seed in (0, 1):
-        diff = compare_onnx(session, exported["model"], points, category, seed=seed)
-        assert max(diff.values()) < 5e-3, (seed, diff)
+    for points, category in (_scene_clouds(scene, batch), _tiled_quantised_clouds(batch, seed=batch)):
+        for seed in (0, 1):
+            diff = compare_onnx(session, exported["model"], points, category, seed=seed)
+            assert max(diff.values()) < 1e-4, (seed, diff)
+
+
+@pytest.mark.parametrize("preset", ["D0", "E0"])
+def test_export_feature_knn_presets_on_quantised_clouds(preset, tmp_path):
+    """RF-F (feature-space kNN) presets pass the same 1e-4 check on random and tiled quantised clouds."""
+    model = small_model(preset, seed=3)
+    extra = [_tiled_quantised_clouds(b, seed=b) for b in (1, 8)]
+    report = export_onnx(model, tmp_path / f"{preset}.onnx", check_batches=(1, 8), extra_checks=extra)
+    assert report["max_abs_diff"] < 1e-4 and len(report["checks"]) == 4
 
 
 def test_onnx_estimator_matches_pytorch_estimator(exported, scene):
@@ -83,7 +101,7 @@ def test_onnx_estimator_matches_pytorch_estimator(exported, scene):
     assert a.indices == b.indices == [0, 1, 2, 3, 4]
     for p, q in zip(a, b):
         for field in ("rotation", "translation", "size"):
-            np.testing.assert_allclose(getattr(p, field), getattr(q, field), atol=5e-3, rtol=0)
+            np.testing.assert_allclose(getattr(p, field), getattr(q, field), atol=1e-4, rtol=0)
     onnx_est.warmup()
     with pytest.raises(ValueError, match="takes exactly 1028 points"):
         PoseEstimator(onnx_est.backend, num_points=512)

@@ -1,6 +1,9 @@
+import math
+
 import torch
 
 from hspose.ops.graph import (
+    cloud_centroid,
     graph_max_pool,
     neighbor_directions,
     neighborhood_max,
@@ -58,3 +61,32 @@ def test_upsample_nearest():
     coarse = torch.arange(6.0).view(1, 3, 2)
     assert torch.equal(upsample_nearest(coarse, torch.tensor([[2, 0, 2, 1]])),
                        torch.tensor([[[4.0, 5], [0, 1], [4, 5], [2, 3]]]))
+
+
+def test_cloud_centroid_matches_exact_sum():
+    points = (torch.randn(3, 1028, 3) * 0.05 + torch.tensor([0.1, -0.2, 0.7])).float()
+    got = cloud_centroid(points)
+    assert got.shape == (3, 1, 3) and got.dtype == torch.float32
+    for b in range(3):
+        for axis in range(3):
+            # math.fsum is the exactly rounded sum: the reference for "rounded once".
+            exact = math.fsum(points[b, :, axis].tolist()) / points.shape[1]
+            assert got[b, 0, axis].item() == torch.tensor(exact, dtype=torch.float32).item()
+
+
+def test_cloud_centroid_is_independent_of_point_order():
+    # Why it exists: a float32 mean depends on the summation order, this one does not, so two
+    # runtimes (or a permuted cloud) get the same centred cloud bit for bit.
+    g = torch.Generator().manual_seed(0)
+    points = (torch.randn(4, 1028, 3, generator=g) * 0.05 + 0.7).float()
+    for _ in range(5):
+        perm = torch.randperm(1028, generator=g)
+        assert torch.equal(cloud_centroid(points[:, perm]), cloud_centroid(points))
+    # translation equivariance up to the final rounding
+    shift = torch.tensor([0.25, -0.5, 0.125])
+    assert torch.allclose(cloud_centroid(points + shift), cloud_centroid(points) + shift, atol=1e-7, rtol=0)
+
+
+def test_cloud_centroid_gradcheck():
+    points = torch.randn(2, 9, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(cloud_centroid, (points,))

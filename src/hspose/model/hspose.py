@@ -22,7 +22,7 @@ from hspose.categories import NUM_CATEGORIES, SYMMETRIC_AT_TEST, mean_size_table
 from hspose.geometry.rotation import orthogonalize_axes, rotation_from_axes
 from hspose.model.encoder import EncoderFeatures, HSEncoder
 from hspose.model.heads import BoxFaceHead, PointMLP, PooledRegressionHead, ReconstructionHead
-from hspose.ops.graph import upsample_nearest
+from hspose.ops.graph import cloud_centroid, upsample_nearest
 from hspose.structures import AuxOutput, PoseOutput
 
 __all__ = ["HSPoseConfig", "HSPose", "PRESETS", "assemble_rotation"]
@@ -186,7 +186,7 @@ class HSPose(nn.Module):
                        neighbors: Mapping[str, Tensor] | None = None) -> Tensor:
         """(B, N, 1286) per-point feature fed to the heads (for inspection and parity checks)."""
         self._check_inputs(points, category)
-        enc = self.encoder(points - points.mean(dim=1, keepdim=True), generator, neighbors)
+        enc = self.encoder(points - cloud_centroid(points), generator, neighbors)
         one_hot = F.one_hot(category.long(), self.config.num_categories).to(points.dtype)
         return torch.cat([enc.per_point(), one_hot.unsqueeze(1).expand(-1, points.shape[1], -1)], -1)
 
@@ -210,7 +210,7 @@ class HSPose(nn.Module):
         """
         self._check_inputs(points, category)
         category = category.long()
-        centroid = points.mean(dim=1, keepdim=True)
+        centroid = cloud_centroid(points)
         centred = points - centroid
         enc = self.encoder(centred, generator, neighbors)
         with_aux = self.training or return_aux

@@ -1,6 +1,7 @@
 """Parameter-free point-set operations."""
 
 from hspose.ops.graph import (
+    cloud_centroid,
     graph_max_pool,
     neighbor_directions,
     neighborhood_max,
@@ -10,6 +11,7 @@ from hspose.ops.graph import (
 from hspose.ops.knn import knn_gather, knn_indices, nearest_index, squared_distances
 
 __all__ = [
+    "cloud_centroid",
     "graph_max_pool",
     "knn_gather",
     "knn_indices",

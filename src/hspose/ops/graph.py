@@ -8,7 +8,20 @@ from torch import Tensor
 
 from hspose.ops.knn import knn_gather
 
-__all__ = ["neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool", "upsample_nearest"]
+__all__ = ["cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool",
+           "upsample_nearest"]
+
+
+def cloud_centroid(points: Tensor) -> Tensor:
+    """(B, N, 3) → (B, 1, 3) mean, accumulated in float64 and rounded once to the input dtype.
+
+    Every neighbour search ranks the centred cloud, and clouds from quantised depth are full of
+    exact distance ties whose order a one-ulp change of the centroid flips (measured: 1e-3 to
+    3e-3 change of the rotation). Two runtimes (PyTorch, ONNX Runtime) sum a float32 mean in
+    different orders and disagree in the last bit; the float64 sum rounded once gives the same
+    float32 centroid in both, so both see the same centred cloud bit for bit.
+    """
+    return points.double().mean(dim=1, keepdim=True).to(points.dtype)
 
 
 def neighbor_directions(points: Tensor, idx: Tensor) -> Tensor:
