@@ -17,7 +17,11 @@ PyTorch path does, and gives the same poses. A deterministic default (the draw o
 runtimes that want fixed inputs. Measured effect of the draw (8 random keep-sets against a fixed
 one, 5 ray-cast box clouds, small randomly initialised nets, so an indication of sensitivity, not
 of trained accuracy): D0 rotation 0.07° median / 0.22° max, translation 0.17 / 0.35 mm, size
-0.19 / 0.62 mm; E0 similar; A0 (no STE) 2.0° / 7.5°, 8.5 / 33 mm. Trained weights still to measure.
+0.19 / 0.62 mm; E0 similar; A0 (no STE) 2.0° / 7.5°, 8.5 / 33 mm. On trained (narrow, 300-step,
+synthetic-study) nets, ``hspose evaluate --fixed-keep-sets`` over 60 test frames: NOCS IoU50 with the
+fixed default 26.0 (D0) and 33.8 (A0) against 27.6 ± 0.6 and 38.8 ± 1.7 over 5 seeds of random
+per-frame draws — one fixed draw for every frame costs accuracy, so feed per-frame draws as
+``PoseEstimator.from_onnx`` does and keep the default for smoke tests.
 
 The model's input checks are data-dependent Python branches that ``torch.export`` cannot trace;
 the exported graph leaves them to the caller (``PoseEstimator`` validates before calling it).
@@ -39,7 +43,7 @@ from torch import Tensor, nn
 
 from hspose.data.preprocess import NUM_POINTS
 from hspose.fileio import atomic_write_bytes
-from hspose.inference import draw_keep_sets, frame_generator
+from hspose.inference import default_keep_sets, draw_keep_sets, frame_generator
 
 __all__ = ["InferenceGraph", "ExportMismatch", "export_onnx", "default_tolerance", "compare_onnx", "random_clouds",
            "ONNX_OUTPUTS", "build_onnx"]
@@ -141,7 +145,7 @@ def build_onnx(model, num_points: int = NUM_POINTS, seed: int = 0) -> bytes:
                 output_names=list(ONNX_OUTPUTS), optimize=True, verbose=False)
     finally:
         quiet.setLevel(level)
-    default1, default2 = draw_keep_sets(frame_generator(0), num_points, rate)
+    default1, default2 = default_keep_sets(num_points, rate)
     info = {"format": "hspose-onnx", "version": 1, "num_points": num_points, "pool_rate": rate,
             "model_config": model.config.to_dict(), "outputs": list(ONNX_OUTPUTS),
             "pool1_keep": default1.tolist(), "pool2_keep": default2.tolist()}

@@ -45,6 +45,7 @@ __all__ = [
     "NAMED_INTRINSICS",
     "frame_generator",
     "draw_keep_sets",
+    "default_keep_sets",
     "resolve_intrinsics",
 ]
 
@@ -84,6 +85,11 @@ def draw_keep_sets(generator: torch.Generator, num_points: int, rate: int = 4) -
     first = random_subsample(num_points, rate, generator)
     second = random_subsample(num_points // rate, rate, generator)
     return first, second
+
+
+def default_keep_sets(num_points: int = NUM_POINTS, rate: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fixed keep-sets an exported graph stores as its default: the draw of seed 0, frame 0."""
+    return draw_keep_sets(frame_generator(0), num_points, rate)
 
 
 def resolve_intrinsics(K) -> np.ndarray:

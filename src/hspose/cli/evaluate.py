@@ -16,6 +16,8 @@ def add_arguments(parser):
     parser.add_argument("--seeds", type=int, default=1, help="repeat with this many evaluation seeds (mean ± std)")
     parser.add_argument("--outlier-ratios", default=None,
                         help="comma-separated outlier ratios for the noise-resistance study, e.g. 0,0.1,0.2,0.3,0.4")
+    parser.add_argument("--fixed-keep-sets", action="store_true",
+                        help="also evaluate with the exported ONNX graph's fixed default pooling keep-sets")
     parser.add_argument("--visualize", type=int, default=0, metavar="N", help="render N frames with boxes")
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--out", default=None, help="output folder (default: <train.out_dir>/eval)")
@@ -40,5 +42,5 @@ def run(args) -> int:
     evaluate_checkpoints(config, args.checkpoint, out, labels=args.label, split=args.split or config.eval.split,
                          detections=detections, seeds=args.seeds, outlier_ratios=ratios, visualize=args.visualize,
                          max_frames=args.max_frames if args.max_frames is not None else config.eval.max_frames,
-                         device=args.device)
+                         device=args.device, fixed_keep_sets=args.fixed_keep_sets)
     return 0

@@ -24,6 +24,7 @@ from hspose.data.datasets import EvalDataset, EvalFrame
 from hspose.evaluation import compute_nocs_map, save_frame_result
 from hspose.evaluation.plots import plot_metric_vs_outlier_ratio
 from hspose.evaluation.report import format_table, write_report
+from hspose.inference import default_keep_sets
 from hspose.model.hspose import HSPose
 from hspose.seeding import frame_generator
 
@@ -44,13 +45,18 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def predict_frame(model: HSPose, frame: EvalFrame, generator: torch.Generator, device: torch.device):
-    """(rotations (K',3,3), translations (K',3), sizes (K',3)) numpy for the frame's kept detections."""
+def predict_frame(model: HSPose, frame: EvalFrame, generator: torch.Generator, device: torch.device,
+                  keep_sets: tuple[torch.Tensor, torch.Tensor] | None = None):
+    """(rotations (K',3,3), translations (K',3), sizes (K',3)) numpy for the frame's kept detections.
+
+    ``keep_sets`` fixes both pooling keep-sets (else they are drawn from ``generator``).
+    """
     if len(frame.points) == 0:
         empty = np.zeros((0, 3))
         return np.zeros((0, 3, 3)), empty, empty
+    neighbors = None if keep_sets is None else {"pool1_keep": keep_sets[0], "pool2_keep": keep_sets[1]}
     with torch.inference_mode():
-        out = model(frame.points.to(device), frame.category.to(device), generator=generator)
+        out = model(frame.points.to(device), frame.category.to(device), generator=generator, neighbors=neighbors)
     return (out.rotation.double().cpu().numpy(), out.translation.double().cpu().numpy(),
             out.size.double().cpu().numpy())
 
@@ -73,8 +79,14 @@ def frame_result(frame: EvalFrame, rotations, translations, sizes) -> dict:
 
 def evaluate_model(model: HSPose, config: ExperimentConfig, *, split: str = "real_test", detections=None,
                    seed: int | None = None, max_frames: int | None = None, outlier_ratio: float = 0.0,
-                   results_dir: str | Path | None = None, progress: bool = False) -> dict:
-    """Predict every frame of ``split`` and score it; returns metrics (NOCS and box IoU) and speed."""
+                   results_dir: str | Path | None = None, progress: bool = False,
+                   fixed_keep_sets: bool = False) -> dict:
+    """Predict every frame of ``split`` and score it; returns metrics (NOCS and box IoU) and speed.
+
+    ``fixed_keep_sets`` pools every frame with the exported graph's default keep-sets
+    (:func:`hspose.inference.default_keep_sets`) instead of a seeded random draw per frame, which
+    measures what an ONNX runtime fed the stored default computes.
+    """
     device = next(model.parameters()).device
     seed = config.eval.seed if seed is None else seed
     root = Path(config.data.root)
@@ -86,6 +98,7 @@ def evaluate_model(model: HSPose, config: ExperimentConfig, *, split: str = "rea
     else:
         dataset = EvalDataset(root, split, use_gt_masks=True, **kwargs)
     count = len(dataset) if max_frames is None else min(len(dataset), max_frames)
+    keep_sets = default_keep_sets(config.data.num_points, model.config.pool_rate) if fixed_keep_sets else None
     was_training = model.training
     model.eval()
     frames, network_s, total_s, objects, skipped = [], [], [], 0, 0
@@ -100,7 +113,8 @@ def evaluate_model(model: HSPose, config: ExperimentConfig, *, split: str = "rea
             frame = dataset[index]
             _sync(device)
             net_start = time.perf_counter()
-            rotations, translations, sizes = predict_frame(model, frame, frame_generator(seed, index), device)
+            rotations, translations, sizes = predict_frame(model, frame, frame_generator(seed, index), device,
+                                                           keep_sets)
             _sync(device)
             end = time.perf_counter()
             result = frame_result(frame, rotations, translations, sizes)
@@ -137,6 +151,13 @@ def summarize_seeds(summaries: list[dict]) -> dict:
             values = [100 * s[row][key] for s in summaries]
             out[row][key] = (float(np.mean(values)), float(np.std(values)))
     return out
+
+
+def _rows_table(rows: dict, keys=("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm")) -> str:
+    """Markdown table of named metric rows (fractions, shown in percent)."""
+    lines = ["| | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(f"{100 * row[k]:.1f}" for k in keys) + " |" for name, row in rows.items()]
+    return "\n".join(lines)
 
 
 def _seed_table(stats: dict, keys=("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm")) -> str:
@@ -181,8 +202,13 @@ def render_overlays(config: ExperimentConfig, frames: list[dict], out_dir: Path,
 def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_dir: str | Path, *,
                          labels: list[str] | None = None, split: str = "real_test", detections=None,
                          seeds: int = 1, outlier_ratios: list[float] | None = None, visualize: int = 0,
-                         max_frames: int | None = None, device: str = "cpu", progress: bool = True) -> dict:
-    """The ``hspose evaluate`` job: results, report, seeds study, outlier study, overlays."""
+                         max_frames: int | None = None, device: str = "cpu", progress: bool = True,
+                         fixed_keep_sets: bool = False) -> dict:
+    """The ``hspose evaluate`` job: results, report, seeds study, outlier study, overlays.
+
+    ``fixed_keep_sets`` adds a run with the exported graph's default keep-sets, reported beside the
+    random (seeded) ones.
+    """
     from hspose.checkpoint import load_model
 
     out_dir = Path(out_dir)
@@ -210,6 +236,16 @@ def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_d
                 _seed_table(stats)
             (target / "metrics_seeds.json").write_text(json.dumps(stats, indent=2, ensure_ascii=False))
             summary.setdefault("seeds", {})[label] = stats
+        if fixed_keep_sets:
+            fixed = evaluate_model(model, config, split=split, detections=detections, seed=base_seed,
+                                   max_frames=max_frames, progress=progress, fixed_keep_sets=True)
+            rows = {"random keep-sets (seed %d)" % base_seed: main["metrics"].summary()["mean"],
+                    "fixed keep-sets (exported default)": fixed["metrics"].summary()["mean"]}
+            extra["Pooling keep-sets: random per frame vs the exported graph's fixed default (NOCS IoU, mean)"] = \
+                _rows_table(rows)
+            (target / "metrics_fixed_keep_sets.json").write_text(
+                json.dumps(fixed["metrics"].summary(), indent=2, ensure_ascii=False))
+            summary.setdefault("fixed_keep_sets", {})[label] = fixed["metrics"].summary()
         if outlier_ratios:
             curve = {}
             for ratio in outlier_ratios:
