@@ -239,7 +239,7 @@ def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_d
         if fixed_keep_sets:
             fixed = evaluate_model(model, config, split=split, detections=detections, seed=base_seed,
                                    max_frames=max_frames, progress=progress, fixed_keep_sets=True)
-            rows = {"random keep-sets (seed %d)" % base_seed: main["metrics"].summary()["mean"],
+            rows = {f"random keep-sets (seed {base_seed})": main["metrics"].summary()["mean"],
                     "fixed keep-sets (exported default)": fixed["metrics"].summary()["mean"]}
             extra["Pooling keep-sets: random per frame vs the exported graph's fixed default (NOCS IoU, mean)"] = \
                 _rows_table(rows)
