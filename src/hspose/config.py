@@ -34,6 +34,9 @@ class DataConfig:
     handle_visibility: str = "auto"
     mask_noise_p: float = 0.5
     min_points: int = 50
+    # CAMERA depth: "plain" _depth.png (foreground only, what HS-Pose uses) or "composed"
+    # (camera_full_depths/<split>/<folder>/<frame>_composed.png, objects over the real background).
+    camera_depth: str = "plain"
 
 
 @dataclass

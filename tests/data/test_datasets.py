@@ -138,3 +138,33 @@ def test_eval_from_detections_reports_skips_and_keeps_frame(prepared_tree, tmp_p
     assert frame.category.tolist() == [0, 5]
     with pytest.raises(ValueError, match="exactly one"):
         EvalDataset(root, "real_test")
+
+
+def test_camera_composed_depth(prepared_tree, tmp_path):
+    from hspose.data.camera import load_depth
+    from hspose.data.datasets import depth_image_path
+    from PIL import Image
+
+    root = tmp_path / "t"
+    shutil.copytree(prepared_tree[0], root)
+    plain = PoseDataset(root, "CAMERA", "train", seed=5, mask_noise_p=0.0).sample(0)
+    with pytest.raises(FileNotFoundError, match="composed CAMERA depth not found: .*0000_composed.png"):
+        PoseDataset(root, "CAMERA", "train", seed=5, camera_depth="composed").sample(0)
+    with pytest.raises(ValueError, match="camera_depth must be one of"):
+        PoseDataset(root, "CAMERA", "train", camera_depth="full")
+    # The composed image: the same objects over a background 1.5 m away (uint16 mm, one channel).
+    depth = load_depth(root / "CAMERA" / "train" / "00000" / "0000_depth.png")
+    composed = np.where(depth > 0, depth, 1500).astype(np.uint16)
+    target = root / "camera_full_depths" / "train" / "00000" / "0000_composed.png"
+    target.parent.mkdir(parents=True)
+    Image.fromarray(composed).save(target)
+    assert depth_image_path(root, "CAMERA", "train/00000/0000", "composed") == target
+    real_path = root / "Real" / "train/scene_1/0000_depth.png"
+    assert depth_image_path(root, "Real", "train/scene_1/0000", "composed") == real_path
+    (root / "CAMERA" / "train" / "00000" / "0000_depth.png").unlink()  # proves the composed file is the one read
+    composed_ds = PoseDataset(root, "CAMERA", "train", seed=5, camera_depth="composed", mask_noise_p=0.0)
+    # Inside the object's mask both images hold the same depth, so the samples agree exactly ...
+    assert torch.equal(composed_ds.sample(0).points, plain.points)
+    # ... but the training mask noise dilates onto the background, which only the composed depth has.
+    noisy = PoseDataset(root, "CAMERA", "train", seed=5, camera_depth="composed", mask_noise_p=1.0)
+    assert max(float(noisy.sample(0, draw).points[:, 2].max()) for draw in range(4)) > 1.45

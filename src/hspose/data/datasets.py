@@ -49,6 +49,8 @@ __all__ = [
     "synthetic_dataset",
     "MODEL_PICKLES",
     "LIST_FILES",
+    "CAMERA_DEPTHS",
+    "depth_image_path",
 ]
 
 log = logging.getLogger(__name__)
@@ -67,6 +69,32 @@ LIST_FILES = {
     ("Real", "test"): "test_list.txt",
 }
 MUG_CLASS_ID = 6
+
+
+CAMERA_DEPTHS = ("plain", "composed")
+
+
+def _check_camera_depth(camera_depth: str) -> str:
+    if camera_depth not in CAMERA_DEPTHS:
+        raise ValueError(f"camera_depth must be one of {CAMERA_DEPTHS}, got {camera_depth!r}")
+    return camera_depth
+
+
+def depth_image_path(root: Path, source: str, rel: str, camera_depth: str = "plain") -> Path:
+    """The depth PNG of frame ``rel`` (e.g. ``train/00000/0000``).
+
+    ``camera_depth="composed"`` reads CAMERA frames from the 2021 composed depth (synthetic objects
+    over the real background, unpacked as ``ROOT/camera_full_depths/<split>/<folder>/<frame>_composed.png``)
+    instead of the foreground-only ``_depth.png``; HS-Pose itself uses the plain one (it back-projects
+    inside masks only), the composed one gives spilled detection masks background depth as in Real.
+    """
+    if _check_camera_depth(camera_depth) == "composed" and source == "CAMERA":
+        path = root / "camera_full_depths" / f"{rel}_composed.png"
+        if not path.is_file():
+            raise FileNotFoundError(f"composed CAMERA depth not found: {path} (unpack camera_composed_depth.zip "
+                                    f"as {root / 'camera_full_depths'}, or use camera_depth='plain')")
+        return path
+    return root / source / f"{rel}_depth.png"
 
 
 def _check_source(source: str, split: str) -> None:
@@ -122,9 +150,11 @@ class PoseDataset(Dataset):
         dzi: bool = True,
         max_attempts: int = 8,
         list_file=None,
+        camera_depth: str = "plain",
     ):
         self.root = Path(root)
         _check_source(source, split)
+        self.camera_depth = _check_camera_depth(camera_depth)
         _check_root(self.root, source)
         if handle_visibility not in ("auto", "file", "visible"):
             raise ValueError(f"handle_visibility must be auto/file/visible, got {handle_visibility!r}")
@@ -240,8 +270,9 @@ class PoseDataset(Dataset):
         return self.sample(index % len(self), index // len(self))
 
     def _points(self, item: int, rng: np.random.Generator) -> np.ndarray:
-        prefix = self.root / self.source / self.frames[self._frame[item]]
-        depth = load_depth(f"{prefix}_depth.png")
+        rel = self.frames[self._frame[item]]
+        prefix = self.root / self.source / rel
+        depth = load_depth(depth_image_path(self.root, self.source, rel, self.camera_depth))
         mask = read_mask(f"{prefix}_mask.png") == self._instance_id[item]
         if mask.shape != depth.shape:
             raise ValueError(f"{prefix}_mask.png: shape {mask.shape} differs from its depth {depth.shape}")
@@ -409,6 +440,7 @@ class EvalDataset(Dataset):
         mean_size_source: str = "real",
         list_file=None,
         outlier_ratio: float = 0.0,
+        camera_depth: str = "plain",
     ):
         if split not in self.SPLITS:
             raise ValueError(f"split must be one of {sorted(self.SPLITS)}, got {split!r}")
@@ -417,6 +449,7 @@ class EvalDataset(Dataset):
         self.root = Path(root)
         self.source, self.subset, self.benchmark = self.SPLITS[split]
         _check_root(self.root, self.source)
+        self.camera_depth = _check_camera_depth(camera_depth)
         self.use_gt_masks = use_gt_masks
         self.detections_dir = None
         if detections_dir is not None:
@@ -447,7 +480,7 @@ class EvalDataset(Dataset):
         rel = self.frames[int(index)]
         prefix = self.root / self.source / rel
         rng = np.random.default_rng([self.seed, int(index)])
-        depth = load_depth(f"{prefix}_depth.png")
+        depth = load_depth(depth_image_path(self.root, self.source, rel, self.camera_depth))
         label = None
         if self.use_gt_masks:
             label = read_label(f"{prefix}_label.pkl")

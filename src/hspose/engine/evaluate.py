@@ -90,7 +90,8 @@ def evaluate_model(model: HSPose, config: ExperimentConfig, *, split: str = "rea
     device = next(model.parameters()).device
     seed = config.eval.seed if seed is None else seed
     root = Path(config.data.root)
-    kwargs = dict(num_points=config.data.num_points, seed=seed, mean_size_source=config.data.mean_size_source)
+    kwargs = dict(num_points=config.data.num_points, seed=seed, mean_size_source=config.data.mean_size_source,
+                  camera_depth=config.data.camera_depth)
     if outlier_ratio:
         kwargs["outlier_ratio"] = outlier_ratio
     if detections:

@@ -72,7 +72,8 @@ def build_datasets(config: ExperimentConfig) -> tuple[MixedDataset, list[float]]
         raise ValueError(f"data.sources must be a non-empty list of 'Real' / 'CAMERA', got {sources}")
     datasets = [PoseDataset(d.root, source, "train", num_points=d.num_points, seed=config.seed + i,
                             min_points=d.min_points, mean_size_source=d.mean_size_source,
-                            handle_visibility=d.handle_visibility, mask_noise_p=d.mask_noise_p)
+                            handle_visibility=d.handle_visibility, mask_noise_p=d.mask_noise_p,
+                            camera_depth=d.camera_depth)
                 for i, source in enumerate(sources)]
     if len(sources) == 1:
         probabilities = [1.0]
