@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from hspose.categories import NUM_CATEGORIES
 
@@ -46,25 +45,54 @@ def _crop(mask: np.ndarray, margin: int):
     return slice(max(0, y1 - margin), min(h, y2 + margin)), slice(max(0, x1 - margin), min(w, x2 + margin))
 
 
+def _erode(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """Binary erosion by the 4-neighbour cross, outside the array counting as False
+    (``scipy.ndimage.binary_erosion`` with its defaults), as plain numpy slicing."""
+    m = mask
+    for _ in range(iterations):
+        out = m.copy()
+        out[1:] &= m[:-1]
+        out[:-1] &= m[1:]
+        out[:, 1:] &= m[:, :-1]
+        out[:, :-1] &= m[:, 1:]
+        out[0] = out[-1] = False
+        out[:, 0] = out[:, -1] = False
+        m = out
+    return m
+
+
+def _dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """Binary dilation by the 4-neighbour cross (``scipy.ndimage.binary_dilation`` defaults)."""
+    m = mask
+    for _ in range(iterations):
+        out = m.copy()
+        out[1:] |= m[:-1]
+        out[:-1] |= m[1:]
+        out[:, 1:] |= m[:, :-1]
+        out[:, :-1] |= m[:, 1:]
+        m = out
+    return m
+
+
 def _perturb(mask: np.ndarray, rng: np.random.Generator, options: DetectionOptions) -> np.ndarray:
     margin = options.max_morph_px + 14
     sl = _crop(mask, margin)
     m = mask[sl].copy()
     k = int(rng.integers(-options.max_morph_px, options.max_morph_px + 1))
     if k > 0:
-        m = ndimage.binary_dilation(m, iterations=k)
+        m = _dilate(m, k)
     elif k < 0:
-        eroded = ndimage.binary_erosion(m, iterations=-k)
+        eroded = _erode(m, -k)
         m = eroded if eroded.sum() >= 0.5 * m.sum() else m
     if rng.random() < options.bleed_prob and m.any():
-        ys, xs = np.nonzero(m ^ ndimage.binary_erosion(m))
+        ys, xs = np.nonzero(m ^ _erode(m))
         if len(ys):
             i = int(rng.integers(len(ys)))
             r = rng.uniform(3, 10)
             yy, xx = np.ogrid[: m.shape[0], : m.shape[1]]
             m |= (yy - ys[i]) ** 2 + (xx - xs[i]) ** 2 <= r * r
     if rng.random() < options.ragged_prob:
-        band = ndimage.binary_dilation(m) & ~ndimage.binary_erosion(m)
+        band = _dilate(m) & ~_erode(m)
         m = np.where(band, rng.random(m.shape) < 0.5, m)
     out = np.zeros_like(mask)
     out[sl] = m

@@ -24,7 +24,7 @@ from hspose.categories import CATEGORY_NAMES, to_nocs_class_id
 from . import writer
 from .detections import DetectionOptions, simulate_detections
 from .meshes import InstanceModel, build_pool
-from .render import pixel_directions, render, table_triangles
+from .render import PosedMesh, pixel_directions, render, rows_times, table_triangles
 from .scene import INTRINSICS, Intrinsics, SceneLayout, sample_layout, sample_view
 from .sensor import SensorOptions, apply_sensor
 
@@ -35,6 +35,7 @@ FORMAT = "hspose-synth/1"
 SPLIT_CODES = {"train": 1, "test": 2}
 MUG = CATEGORY_NAMES.index("mug")
 MIN_PIXELS = 64  # SPD drops instances with fewer depth pixels; truth follows the same rule
+_IMAGE_STYLES = {"color": "photo", "depth": "photo", "mask": "runs", "coord": "labels"}  # writer.PNG_STYLES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +84,8 @@ class SynthOptions:
             raise ValueError(f"image size {self.width}x{self.height} is too small")
         if self.backend not in ("embree", "numpy"):
             raise ValueError(f"backend must be 'embree' or 'numpy', got {self.backend!r}")
+        if not 0 <= self.png_compression <= 9:
+            raise ValueError(f"png_compression must be a zlib level in 0..9, got {self.png_compression}")
 
     def sensor(self) -> SensorOptions:
         if not self.noise:
@@ -102,6 +105,12 @@ class SynthOptions:
             false_positives=self.false_positives,
             outlier_ratio=self.outlier_ratio,
         )
+
+
+def _pixel_axes(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (W,) x/z and (H,) y/z of the pixel rays (the columns of :func:`pixel_directions`)."""
+    d = pixel_directions(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    return d[: intr.width, 0], d[:: intr.width, 1]
 
 
 def frame_prefix(out_dir: Path, split: str, index: int, frames_per_scene: int) -> tuple[Path, int, int]:
@@ -167,18 +176,16 @@ class FrameMaker:
                 rotation = view.rotation @ obj.rotation
                 translation = view.rotation @ (obj.position - view.eye)
                 poses.append((rotation, translation))
-                meshes.append(
-                    (obj.model.triangles.astype(np.float64) @ rotation.T + translation).astype(np.float32)
-                )
+                # Posed rather than transformed: embree keeps one acceleration structure per model.
+                meshes.append(PosedMesh(obj.model.triangles, rotation, translation, key=obj.model.name))
             h = layout.table_half_size
             corners = np.array([[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h]], np.float64)
             meshes.append(table_triangles((corners - view.eye) @ view.rotation.T))
             result = render(meshes, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, o.backend)
             depth_mm = apply_sensor(result.depth, result.normal, directions, intr.fx, o.sensor(), rng)
-            counts = [
-                int(((result.index == i) & (depth_mm > 0)).sum()) if not obj.is_distractor else 0
-                for i, obj in enumerate(layout.objects)
-            ]
+            n = len(layout.objects)
+            seen = np.bincount(result.index[depth_mm > 0] + 1, minlength=n + 2)[1:]
+            counts = [0 if obj.is_distractor else int(seen[i]) for i, obj in enumerate(layout.objects)]
             if max(counts, default=0) >= MIN_PIXELS:
                 break
         return self._assemble(
@@ -190,17 +197,26 @@ class FrameMaker:
     ) -> dict:
         o, intr = self.options, self.intr
         shape = (intr.height, intr.width)
-        len(layout.objects)
-        instance_map = np.full(shape, 255, np.uint8)
-        nocs = np.zeros((*shape, 3))
-        on_instance = np.zeros(shape, bool)
-        points = result.depth[..., None] * directions.reshape(*shape, 3)
+        n = len(layout.objects)
+        # The pixels of every object, grouped by object (ascending pixel order within each).
+        label = result.index.reshape(-1)
+        object_pixels = np.flatnonzero((label >= 0) & (label < n))
+        owner = label[object_pixels]
+        order = np.argsort(owner, kind="stable")
+        object_pixels, owner = object_pixels[order], owner[order]
+        bounds = np.searchsorted(owner, np.arange(n + 1))
+        instance_map = np.full(shape[0] * shape[1], 255, np.uint8)
+        instance_map[object_pixels] = owner + 1
+        coord = np.zeros((shape[0] * shape[1], 3), np.uint8)
+        depth_flat, depth_mm_flat = result.depth.reshape(-1), depth_mm.reshape(-1)
         truth_rows, distractor_masks = [], []
         meta_lines = []
         for i, obj in enumerate(layout.objects):
             model = obj.model
-            pixels = result.index == i
-            instance_map[pixels] = i + 1
+            pix = object_pixels[bounds[i] : bounds[i + 1]]
+            pixels = np.zeros(shape[0] * shape[1], bool)
+            pixels[pix] = True
+            pixels = pixels.reshape(shape)
             class_id = 0 if obj.is_distractor else to_nocs_class_id(model.category)
             meta_lines.append(f"{i + 1} {class_id} {model.name}")
             if obj.is_distractor:
@@ -208,25 +224,24 @@ class FrameMaker:
                 continue
             rotation, translation = poses[i]
             diagonal = float(np.linalg.norm(model.extents))
-            local = (points[pixels] - translation) @ rotation  # R^T (p - t), object frame
-            nocs[pixels] = local / diagonal + 0.5
-            on_instance |= pixels
+            points = depth_flat[pix, None] * directions[pix]
+            local = rows_times(points, rotation, -(translation @ rotation))  # R^T (p - t), object frame
+            coord[pix] = writer.encode_coord(local / diagonal + 0.5)
             if counts[i] < MIN_PIXELS:
                 continue
             handle = 1
             if model.category == MUG:
-                observed = (depth_mm[pixels] > 0) & (local[:, 0] > model.handle_x_min)
+                observed = (depth_mm_flat[pix] > 0) & (local[:, 0] > model.handle_x_min)
                 handle = int(observed.sum() >= o.handle_min_pixels * (intr.width * intr.height) / (640 * 480))
             truth_rows.append((i, obj, rotation, translation, diagonal, pixels, handle))
-        del points
-        color = self._shade(layout, view, result, directions, rng)
+        color = self._shade(layout, view, result, directions, rng, object_pixels, owner)
         truth, gts, gt_for_detections = self._labels(split, truth_rows)
         rel = f"Real/{split}/scene_{scene}/{frame:04d}"
         out = {
             "color": color,
             "depth": depth_mm,
-            "mask": writer.encode_mask(instance_map),
-            "coord": writer.encode_coord(nocs) * on_instance[..., None],
+            "mask": writer.encode_mask(instance_map.reshape(shape)),
+            "coord": coord.reshape(*shape, 3),
             "meta": "\n".join(meta_lines) + "\n",
             "truth": truth,
         }
@@ -313,47 +328,85 @@ class FrameMaker:
         }
         return truth, gts, gt_for_detections
 
-    def _shade(self, layout, view, result, directions, rng) -> np.ndarray:
-        """A Lambert-shaded colour image: instance colours, a wood-grain table, a graded wall."""
+    def _shade(self, layout, view, result, directions, rng, object_pixels=None, owner=None) -> np.ndarray:
+        """A Lambert-shaded colour image: instance colours, a wood-grain table, a graded wall.
+
+        Works on (H, W) planes, one colour channel at a time (numpy is slow on a trailing axis of 3).
+        ``object_pixels`` (flat indices) and ``owner`` (their object) may come precomputed.
+        """
         intr = self.intr
         shape = (intr.height, intr.width)
         index = result.index
         n = len(layout.objects)
-        palette = np.array(
-            [obj.model.color for obj in layout.objects] + [layout.table_color, layout.wall_color], np.float32
-        )
         hit = index >= 0
-        base = np.take(palette, np.where(hit, index, n + 1), axis=0)
-        factor = np.where(hit, np.float32(1.0), np.linspace(0.85, 1.1, shape[0], dtype=np.float32)[:, None])
+        dx, dy = _pixel_axes(intr)
+        f32 = np.float32
+        rotation = view.rotation.astype(f32)
+        # Lambert with the (unit) normal turned towards the camera: |n.l| where n faces the viewer.
+        nx, ny, nz = (result.normal[..., k] for k in range(3))
+        light = (view.rotation @ np.array([0.35, 1.0, 0.45]) / np.linalg.norm([0.35, 1.0, 0.45])).astype(f32)
+        facing = nx * dx[None, :]
+        facing += ny * dy[:, None]
+        facing += nz
+        lambert = nx * light[0]
+        lambert += ny * light[1]
+        lambert += nz * light[2]
+        np.negative(lambert, out=lambert, where=facing > 0)
+        np.clip(lambert, 0.0, 1.0, out=lambert)
+        factor = lambert
+        factor *= f32(0.65)
+        factor += f32(0.35)
+        np.copyto(factor, np.linspace(0.85, 1.1, shape[0], dtype=f32)[:, None], where=~hit)
         on_table = index == n
         if on_table.any():  # wood grain in world coordinates, so it stays put across views
-            d = directions.reshape(*shape, 3)[on_table]
-            world = (result.depth[on_table, None] * d) @ view.rotation + view.eye
-            factor[on_table] = 0.93 + 0.07 * np.sin(world[:, 0] * 160 + 4 * np.sin(world[:, 2] * 11))
-        normal = result.normal
-        d = directions.reshape(*shape, 3)
-        length = np.sqrt(np.einsum("hwi,hwi->hw", normal, normal)) + np.float32(1e-12)
-        light = (view.rotation @ np.array([0.35, 1.0, 0.45]) / np.linalg.norm([0.35, 1.0, 0.45])).astype(
-            np.float32
+            # world = (depth * d) @ R + eye, with d = (dx[u], dy[v], 1)
+            z = result.depth.astype(f32)
+            wx = (rotation[0, 0] * dx)[None, :] + (rotation[1, 0] * dy + rotation[2, 0])[:, None]
+            wx *= z
+            wx += f32(view.eye[0])
+            wz = (rotation[0, 2] * dx)[None, :] + (rotation[1, 2] * dy + rotation[2, 2])[:, None]
+            wz *= z
+            wz += f32(view.eye[2])
+            wz *= f32(11)
+            np.sin(wz, out=wz)
+            wz *= f32(4)
+            wx *= f32(160)
+            wx += wz
+            np.sin(wx, out=wx)
+            wx *= f32(0.07)
+            wx += f32(0.93)
+            np.multiply(factor, wx, out=factor, where=on_table)
+        palette = np.array(
+            [obj.model.color for obj in layout.objects] + [layout.table_color, layout.wall_color], np.float64
         )
-        # Lambert with the normal turned towards the camera: |n.l| where n faces the viewer.
-        facing = np.sign(np.einsum("hwi,hwi->hw", normal, d))
-        lambert = np.clip(-facing * np.einsum("hwi,i->hw", normal, light) / length, 0.0, 1.0)
-        factor *= np.where(hit, np.float32(0.35) + np.float32(0.65) * lambert, np.float32(1.0))
-        image = base * factor[..., None]
+        palette = (palette * 255).astype(f32)
+        if object_pixels is None:
+            flat = index.reshape(-1)
+            object_pixels = np.flatnonzero((flat >= 0) & (flat < n))
+            owner = flat[object_pixels]
         # Sensor grain: a random window of a per-process noise texture (drawing 0.9 M normals per
         # frame would cost more than the ray casting).
         texture = self._grain(shape)
-        dy, dx = int(rng.integers(0, 64)), int(rng.integers(0, 64))
-        image += texture[dy : dy + shape[0], dx : dx + shape[1]]
-        return (np.clip(image, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+        oy, ox = int(rng.integers(0, 64)), int(rng.integers(0, 64))
+        image = np.empty((*shape, 3), np.uint8)
+        channel = np.empty(shape, f32)
+        for c in range(3):
+            np.copyto(channel, palette[n + 1, c])  # the wall
+            np.copyto(channel, palette[n, c], where=on_table)
+            channel.reshape(-1)[object_pixels] = palette[owner, c]
+            channel *= factor
+            channel += texture[c, oy : oy + shape[0], ox : ox + shape[1]]  # holds the +0.5 of rounding
+            np.clip(channel, 0.5, 255.5, out=channel)
+            image[..., c] = channel  # truncation: clip(x, 0, 1) * 255 rounded to nearest
+        return image
 
     def _grain(self, shape) -> np.ndarray:
+        """(3, H + 64, W + 64) float32 noise planes in 8-bit units, plus 0.5 for rounding."""
         if getattr(self, "_grain_texture", None) is None:
             rng = np.random.default_rng([self.seed, 99])
-            self._grain_texture = (
-                rng.standard_normal((shape[0] + 64, shape[1] + 64, 3), dtype=np.float32) * 0.012
-            )
+            noise = rng.standard_normal((shape[0] + 64, shape[1] + 64, 3), dtype=np.float32)
+            self._grain_texture = np.ascontiguousarray(noise.transpose(2, 0, 1)) * np.float32(0.012 * 255)
+            self._grain_texture += np.float32(0.5)
         return self._grain_texture
 
     def write_frame(self, split: str, index: int) -> str:
@@ -364,8 +417,8 @@ class FrameMaker:
             return "skipped"
         data = self.render_frame(split, index)
         level = self.options.png_compression
-        for key in ("color", "depth", "mask", "coord"):
-            writer.write_png(Path(f"{prefix}_{key}.png"), data[key], level)
+        for key, style in _IMAGE_STYLES.items():
+            writer.write_png(Path(f"{prefix}_{key}.png"), data[key], level, style)
         writer.write_text(Path(f"{prefix}_meta.txt"), data["meta"])
         if split == "test":
             writer.write_pickle(

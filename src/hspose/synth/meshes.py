@@ -63,6 +63,7 @@ class InstanceModel:
     def __post_init__(self):
         self.extents = self.vertices.max(axis=0) - self.vertices.min(axis=0)
         self.triangles = self.vertices[self.faces].astype(np.float32)
+        self.triangles.setflags(write=False)  # renderers cache acceleration structures built from it
 
     @property
     def is_watertight(self) -> bool:

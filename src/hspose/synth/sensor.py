@@ -54,29 +54,50 @@ def apply_sensor(
     """(H, W) float metres (0 = none) → (H, W) uint16 millimetres after the enabled effects.
 
     ``normal`` (H, W, 3) geometric normals and ``directions`` (H*W, 3) ray directions, camera frame.
+    Edge artifacts and grazing dropout draw random numbers only for the pixels they can change, the
+    axial noise one per pixel, in a fixed order: the result is a pure function of the inputs and
+    ``rng``. Works in float32, far finer than the 1 mm output step.
     """
     height, width = depth.shape
-    valid = depth > 0
-    z = depth.copy()
+    f32 = np.float32
+    z = np.asarray(depth).astype(f32)  # the working copy
+    valid = z > 0
     if options.edge_artifacts:
-        pad = np.pad(z, 1, mode="edge")
-        neighbours = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
-        far = neighbours.max(axis=0)
-        jump = (np.abs(neighbours - z).max(axis=0) > 0.02) | (neighbours == 0).any(axis=0)
-        edge = valid & jump
-        u = rng.random(z.shape)
-        flying = edge & (u < 0.25) & (far > z)
-        mix = rng.uniform(0.1, 0.9, size=z.shape)
-        z = np.where(flying, z + mix * (far - z), z)
-        z[edge & (u >= 0.25) & (u < 0.55)] = 0.0
-    if options.grazing_dropout:
-        d = directions.reshape(height, width, 3)
-        cos = np.abs(np.einsum("hwi,hwi->hw", normal, d)) / (
-            np.linalg.norm(normal, axis=-1) * np.linalg.norm(d, axis=-1) + 1e-12
+        edge = valid & _jumps(z)
+        ey, ex = np.nonzero(edge)
+        u = rng.random(len(ey))
+        here = z[ey, ex]
+        # The farthest 4-neighbour (the image border repeats the edge pixel).
+        far = np.maximum(
+            np.maximum(z[np.maximum(ey - 1, 0), ex], z[np.minimum(ey + 1, height - 1), ex]),
+            np.maximum(z[ey, np.maximum(ex - 1, 0)], z[ey, np.minimum(ex + 1, width - 1)]),
         )
+        flying = np.flatnonzero((u < 0.25) & (far > here))
+        mix = rng.uniform(0.1, 0.9, size=len(flying))
+        moved = here.copy()
+        moved[flying] += mix * (far[flying] - here[flying])
+        moved[(u >= 0.25) & (u < 0.55)] = 0.0
+        z[ey, ex] = moved
+    z = z.reshape(-1)
+    if options.grazing_dropout:
+        # |cos| between surface normal and ray; only pixels below 0.3 can drop out.
+        d = directions.reshape(height, width, 3)
+        n = [normal[..., k].astype(f32, copy=False) for k in range(3)]
+        e = [d[..., k].astype(f32, copy=False) for k in range(3)]
+        dot = n[0] * e[0]
+        dot += n[1] * e[1]
+        dot += n[2] * e[2]
+        dot *= dot
+        norms = n[0] * n[0]
+        norms += n[1] * n[1]
+        norms += n[2] * n[2]
+        norms *= _squared_lengths(directions, e)
+        candidates = np.flatnonzero(valid.reshape(-1) & (dot.reshape(-1) < f32(0.09) * norms.reshape(-1)))
+        cos = np.sqrt(dot.reshape(-1)[candidates]) / (np.sqrt(norms.reshape(-1)[candidates]) + f32(1e-12))
         p = np.clip((0.3 - cos) / 0.25, 0.0, 1.0) * 0.9
-        z[valid & (rng.random(z.shape) < p)] = 0.0
+        z[candidates[rng.random(len(candidates)) < p]] = 0.0
     if options.holes:
+        image = z.reshape(height, width)
         for _ in range(int(rng.poisson(options.mean_holes))):
             cy, cx = rng.uniform(0, height), rng.uniform(0, width)
             ry, rx = rng.uniform(2, 12, size=2) * (height / 480.0)
@@ -84,13 +105,56 @@ def apply_sensor(
             x0, x1 = int(max(0, cx - rx)), int(min(width, cx + rx + 1))
             yy, xx = np.mgrid[y0:y1, x0:x1]
             blob = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0
-            z[y0:y1, x0:x1][blob] = 0.0
+            image[y0:y1, x0:x1][blob] = 0.0
+    # Dense from here on (most pixels have depth); pixels without depth are masked out at the end.
     has = z > 0
     if options.axial_noise:
-        z = np.where(has, z + rng.standard_normal(z.shape) * axial_sigma(z), 0.0)
-    if options.disparity_quantization:
-        focal_baseline = fx * options.baseline
-        disparity = np.round(8.0 * focal_baseline / np.where(has, z, 1.0)) / 8.0
-        z = np.where(has, focal_baseline / np.maximum(disparity, 1.0 / 8.0), 0.0)
-    mm = np.where(has, np.round(z * 1000.0), 0.0)
-    return np.clip(mm, 0, 65535).astype(np.uint16)
+        sigma = z - f32(0.4)
+        sigma *= sigma
+        sigma *= f32(0.0019)
+        sigma += f32(0.0012)  # axial_sigma(z)
+        sigma *= rng.standard_normal(len(z), dtype=f32)
+        z += sigma
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if options.disparity_quantization:
+            focal_baseline = f32(8.0 * fx * options.baseline)  # in 1/8 px
+            disparity = np.divide(focal_baseline, z)
+            np.round(disparity, out=disparity)
+            np.maximum(disparity, f32(1.0), out=disparity)  # at least 1/8 px
+            z = np.divide(focal_baseline, disparity, out=disparity)
+        z *= f32(1000.0)
+        np.round(z, out=z)
+        np.clip(z, 0, 65535, out=z)
+    mm = np.zeros(height * width, np.uint16)
+    np.copyto(mm, z, where=has, casting="unsafe")
+    return mm.reshape(height, width)
+
+
+_LENGTHS: list = [None, None]  # (directions, |d|^2 as (H, W) float32) of the last read-only directions
+
+
+def _squared_lengths(directions: np.ndarray, e: list) -> np.ndarray:
+    """|d|^2 per pixel; cached for a read-only ``directions`` array (pixel_directions is one)."""
+    if _LENGTHS[0] is directions:
+        return _LENGTHS[1]
+    dd = e[0] * e[0]
+    dd += e[1] * e[1]
+    dd += e[2] * e[2]
+    if not directions.flags.writeable:
+        _LENGTHS[:] = [directions, dd]
+    return dd
+
+
+def _jumps(z: np.ndarray) -> np.ndarray:
+    """Pixels with a 4-neighbour more than 2 cm away in depth or without depth."""
+    jump = np.zeros(z.shape, bool)
+    for a, b, ja, jb in (
+        (z[:-1], z[1:], jump[:-1], jump[1:]),
+        (z[:, :-1], z[:, 1:], jump[:, :-1], jump[:, 1:]),
+    ):
+        pair = np.abs(a - b) > 0.02
+        pair |= a == 0
+        pair |= b == 0
+        ja |= pair
+        jb |= pair
+    return jump
