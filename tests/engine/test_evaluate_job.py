@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_overrides
+from engine_helpers import tiny_overrides
 
 from hspose.checkpoint import load_model
 from hspose.cli import main

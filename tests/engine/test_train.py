@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import tiny_overrides
+from engine_helpers import tiny_overrides
 
 from hspose.checkpoint import load_checkpoint
 from hspose.config import load_config

@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from conftest import OBJECTS, SMALL, small_model
+from inference_helpers import OBJECTS, SMALL, small_model
 from PIL import Image
 
 from hspose import HSPoseConfig

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import onnx
 import pytest
-from conftest import OBJECTS, small_model
+from inference_helpers import OBJECTS, small_model
 
 import hspose.export as export
 from hspose.checkpoint import save_checkpoint

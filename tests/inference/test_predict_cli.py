@@ -3,7 +3,7 @@ import pickle
 
 import numpy as np
 import pytest
-from conftest import OBJECTS, small_model
+from inference_helpers import OBJECTS, small_model
 from PIL import Image
 
 from hspose.categories import category_id
