@@ -169,3 +169,66 @@ def test_camera_composed_depth(prepared_tree, tmp_path):
     # ... but the training mask noise dilates onto the background, which only the composed depth has.
     noisy = PoseDataset(root, "CAMERA", "train", seed=5, camera_depth="composed", mask_noise_p=1.0)
     assert max(float(noisy.sample(0, draw).points[:, 2].max()) for draw in range(4)) > 1.45
+
+
+def _index(ds):
+    return {key: getattr(ds, key) for key in PoseDataset._INDEX_ARRAYS}
+
+
+def test_index_cache_round_trip_and_invalidation(prepared_tree, tmp_path, monkeypatch, caplog):
+    import hspose.data.datasets as datasets
+
+    root = tmp_path / "t"
+    shutil.copytree(prepared_tree[0], root)
+    label = root / "Real" / "train" / "scene_1" / "0001_label.pkl"
+    first = PoseDataset(root, "Real", "train")
+    caches = list((root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz"))
+    assert len(caches) == 1
+    fresh = PoseDataset(root, "Real", "train", index_cache=False)
+    assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(_index(first).values(),
+                                                                           _index(fresh).values()))
+
+    def no_labels(path):
+        raise AssertionError(f"label read although the index is cached: {path}")
+
+    with monkeypatch.context() as m:
+        m.setattr(datasets, "read_label", no_labels)
+        cached = PoseDataset(root, "Real", "train")
+    assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(_index(cached).values(),
+                                                                           _index(fresh).values()))
+    assert cached.model_names == fresh.model_names and torch.equal(cached.sample(2).points, fresh.sample(2).points)
+
+    # A changed label gets a new fingerprint: rebuilt, the superseded cache removed.
+    data = pickle.loads(label.read_bytes())
+    data["depth_pixels"][0] = 10
+    label.write_bytes(pickle.dumps(data))
+    changed = PoseDataset(root, "Real", "train")
+    assert len(changed) == len(fresh) - 1 and len(changed.excluded) == len(fresh.excluded) + 1
+    now = list((root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz"))
+    assert len(now) == 1 and now != caches
+
+    # A corrupt cache is rebuilt (and says so), never trusted.
+    now[0].write_bytes(b"not an npz")
+    with caplog.at_level("WARNING", logger="hspose"):
+        rebuilt = PoseDataset(root, "Real", "train")
+    assert "ignoring unreadable index cache" in caplog.text
+    assert np.array_equal(rebuilt._frame, changed._frame)
+
+    # A read-only dataset still indexes, it only warns.
+    shutil.rmtree(root / datasets.INDEX_CACHE_DIR)
+
+    def refuse(*args, **kwargs):
+        raise PermissionError("read-only file system")
+
+    with monkeypatch.context() as m, caplog.at_level("WARNING", logger="hspose"):
+        m.setattr(datasets, "atomic_write_bytes", refuse)
+        assert len(PoseDataset(root, "Real", "train")) == len(changed)
+    assert "could not write the index cache" in caplog.text
+    assert not (root / datasets.INDEX_CACHE_DIR).exists() or not any((root / datasets.INDEX_CACHE_DIR).iterdir())
+
+    # An option that shapes the index is part of the fingerprint.
+    PoseDataset(root, "Real", "train")
+    before = {p.name for p in (root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz")}
+    PoseDataset(root, "Real", "train", min_points=51)
+    after = {p.name for p in (root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz")}
+    assert len(before) == len(after) == 1 and before != after

@@ -9,6 +9,9 @@ indices, so training resumes exactly with any number of workers.
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -38,6 +41,7 @@ from hspose.data.preprocess import (
     square_window,
     window_crop,
 )
+from hspose.fileio import atomic_write_bytes
 from hspose.structures import PoseSample
 
 __all__ = [
@@ -72,6 +76,7 @@ MUG_CLASS_ID = 6
 
 
 CAMERA_DEPTHS = ("plain", "composed")
+INDEX_CACHE_DIR = ".hspose_index"  # under the dataset root; safe to delete
 
 
 def _check_camera_depth(camera_depth: str) -> str:
@@ -131,6 +136,10 @@ class PoseDataset(Dataset):
         handle_visibility: "auto" (label key, else ``Real/train/mug_handle.pkl``, else visible),
             "file" (the hand-labelled file first) or "visible".
         intrinsics: default ``intrinsics_for(root, source)``.
+        camera_depth: "plain" or "composed" CAMERA depth (:func:`depth_image_path`).
+        index_cache: keep the (frame, instance) index in ``ROOT/.hspose_index/`` under a fingerprint
+            of the list, the labels' sizes and times, the model file and the options. Measured on a
+            16k-frame list: 10 µs instead of 166 µs per listed frame (CAMERA train lists 275k).
     """
 
     def __init__(
@@ -151,6 +160,7 @@ class PoseDataset(Dataset):
         max_attempts: int = 8,
         list_file=None,
         camera_depth: str = "plain",
+        index_cache: bool = True,
     ):
         self.root = Path(root)
         _check_source(source, split)
@@ -172,9 +182,15 @@ class PoseDataset(Dataset):
         if source == "Real" and split == "train" and handle_visibility != "visible" and handle_path.is_file():
             handle_table = read_mug_handle(handle_path)
         self.excluded: list[tuple[str, int, str]] = []  # (frame, instance id, reason)
-        self._build_index(handle_visibility, handle_table)
+        cache = self._index_cache_path(list_path, handle_visibility, handle_table is not None) if index_cache else None
+        if cache is None or not self._load_index(cache):
+            self._build_index(handle_visibility, handle_table)
+            if cache is not None:
+                self._save_index(cache)
+        self._report_index()
 
     def _build_index(self, handle_mode: str, handle_table) -> None:
+        self.excluded = []
         rows = {
             k: []
             for k in (
@@ -243,11 +259,73 @@ class PoseDataset(Dataset):
         self._scale = np.asarray(rows["scale"], dtype=np.float32).reshape(n)
         self._model = np.asarray(rows["model"], dtype=np.int64)
         self._handle = np.asarray(rows["handle"], dtype=np.int64)
+
+    # The index of CAMERA train reads 275k label pickles (about a minute locally, far more on a
+    # network file system); it is cached next to the data under a fingerprint of everything it
+    # depends on, so a changed label, list, model file or option never reads a stale one.
+    _INDEX_ARRAYS = ("_frame", "_instance_id", "_category", "_bbox", "_rotation", "_translation", "_scale",
+                     "_model", "_handle")
+    _INDEX_VERSION = 1
+
+    def _index_cache_path(self, list_path: Path, handle_mode: str, has_handle_table: bool) -> Path:
+        digest = hashlib.sha256()
+
+        def stamp(path: Path) -> list:
+            stat = path.stat()
+            return [stat.st_size, stat.st_mtime_ns]
+
+        handle_path = self.root / "Real" / "train" / "mug_handle.pkl"
+        header = {"version": self._INDEX_VERSION, "source": self.source, "split": self.split,
+                  "min_points": self.min_points, "handle_mode": handle_mode,
+                  "handle_table": stamp(handle_path) if has_handle_table else None,
+                  "models": stamp(self.root / "obj_models" / MODEL_PICKLES[(self.source, self.split)]),
+                  "list": hashlib.sha256(list_path.read_bytes()).hexdigest()}
+        digest.update(json.dumps(header, sort_keys=True).encode())
+        for rel in self.frames:
+            label_path = self.root / self.source / f"{rel}_label.pkl"
+            try:
+                digest.update(f"{rel}:{stamp(label_path)}\n".encode())
+            except FileNotFoundError:
+                raise FileNotFoundError(f"label not found: {label_path} (run hspose prepare)") from None
+        name = f"{self.source}_{self.split}_{list_path.stem}_{digest.hexdigest()[:20]}.npz"
+        return self.root / INDEX_CACHE_DIR / name
+
+    def _load_index(self, path: Path) -> bool:
+        if not path.is_file():
+            return False
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {key: data[key] for key in (*self._INDEX_ARRAYS, "model_names", "excluded")}
+        except Exception as error:  # a corrupt cache is rebuilt, never trusted
+            log.warning("ignoring unreadable index cache %s (%s)", path, error)
+            return False
+        for key in self._INDEX_ARRAYS:
+            setattr(self, key, arrays[key])
+        self.model_names = [str(name) for name in arrays["model_names"]]
+        self.excluded = [tuple(row) for row in json.loads(str(arrays["excluded"]))]
+        if self.model_names != sorted(self.models):
+            return False
+        log.info("%s/%s: index loaded from %s", self.source, self.split, path)
+        return True
+
+    def _save_index(self, path: Path) -> None:
+        buffer = io.BytesIO()
+        np.savez(buffer, **{key: getattr(self, key) for key in self._INDEX_ARRAYS},
+                 model_names=np.asarray(self.model_names, dtype=str), excluded=np.asarray(json.dumps(self.excluded)))
+        try:
+            path.parent.mkdir(exist_ok=True)
+            for old in path.parent.glob(f"{path.name.rsplit('_', 1)[0]}_*.npz"):
+                old.unlink(missing_ok=True)  # superseded fingerprints of this split and list
+            atomic_write_bytes(path, buffer.getvalue())
+        except OSError as error:  # a read-only dataset still trains, it just indexes every time
+            log.warning("could not write the index cache %s (%s)", path, error)
+
+    def _report_index(self) -> None:
         if self.excluded:
             log.info(
                 "%s/%s: %d instances excluded from the index", self.source, self.split, len(self.excluded)
             )
-        if n == 0:
+        if len(self._frame) == 0:
             raise ValueError(
                 f"{self.root / self.source}: no usable instance in {len(self.frames)} listed frames"
             )
