@@ -315,7 +315,8 @@ class PoseDataset(Dataset):
         try:
             path.parent.mkdir(exist_ok=True)
             for old in path.parent.glob(f"{path.name.rsplit('_', 1)[0]}_*.npz"):
-                old.unlink(missing_ok=True)  # superseded fingerprints of this split and list
+                if old != path:
+                    old.unlink(missing_ok=True)  # superseded fingerprints of this split and list
             atomic_write_bytes(path, buffer.getvalue())
         except OSError as error:  # a read-only dataset still trains, it just indexes every time
             log.warning("could not write the index cache %s (%s)", path, error)
