@@ -115,7 +115,7 @@ def default_tolerance(config) -> float:
     (``hspose.ops.knn``), so they pick the same neighbours — feature space (RF-F) and clouds from
     quantised depth with exact duplicates included. Measured worst differences (full-size nets,
     batch 1 and 8): random clouds 9.5e-7 (A0), 1.1e-6 (D0), 6.5e-6 (E0); tiled mm-grid clouds
-    7.7e-7, 2.5e-7, 1.0e-6. ``config`` is kept for callers that want a per-preset rule.
+    7.7e-7, 3.3e-7, 1.0e-6. ``config`` is kept for callers that want a per-preset rule.
     """
     return 1e-4
 
