@@ -182,7 +182,8 @@ class PoseDataset(Dataset):
         if source == "Real" and split == "train" and handle_visibility != "visible" and handle_path.is_file():
             handle_table = read_mug_handle(handle_path)
         self.excluded: list[tuple[str, int, str]] = []  # (frame, instance id, reason)
-        cache = self._index_cache_path(list_path, handle_visibility, handle_table is not None) if index_cache else None
+        handle_file = handle_path if handle_table is not None else None
+        cache = self._index_cache_path(list_path, handle_visibility, handle_file) if index_cache else None
         if cache is None or not self._load_index(cache):
             self._build_index(handle_visibility, handle_table)
             if cache is not None:
@@ -260,24 +261,23 @@ class PoseDataset(Dataset):
         self._model = np.asarray(rows["model"], dtype=np.int64)
         self._handle = np.asarray(rows["handle"], dtype=np.int64)
 
-    # The index of CAMERA train reads 275k label pickles (about a minute locally, far more on a
-    # network file system); it is cached next to the data under a fingerprint of everything it
+    # The index of CAMERA train reads 275k label pickles (~45 s here at the measured 166 µs per
+    # frame, far more on a network file system); it is cached next to the data under a fingerprint of everything it
     # depends on, so a changed label, list, model file or option never reads a stale one.
     _INDEX_ARRAYS = ("_frame", "_instance_id", "_category", "_bbox", "_rotation", "_translation", "_scale",
                      "_model", "_handle")
     _INDEX_VERSION = 1
 
-    def _index_cache_path(self, list_path: Path, handle_mode: str, has_handle_table: bool) -> Path:
+    def _index_cache_path(self, list_path: Path, handle_mode: str, handle_file: Path | None) -> Path:
         digest = hashlib.sha256()
 
         def stamp(path: Path) -> list:
             stat = path.stat()
             return [stat.st_size, stat.st_mtime_ns]
 
-        handle_path = self.root / "Real" / "train" / "mug_handle.pkl"
         header = {"version": self._INDEX_VERSION, "source": self.source, "split": self.split,
                   "min_points": self.min_points, "handle_mode": handle_mode,
-                  "handle_table": stamp(handle_path) if has_handle_table else None,
+                  "handle_table": stamp(handle_file) if handle_file is not None else None,
                   "models": stamp(self.root / "obj_models" / MODEL_PICKLES[(self.source, self.split)]),
                   "list": hashlib.sha256(list_path.read_bytes()).hexdigest()}
         digest.update(json.dumps(header, sort_keys=True).encode())
@@ -299,12 +299,13 @@ class PoseDataset(Dataset):
         except Exception as error:  # a corrupt cache is rebuilt, never trusted
             log.warning("ignoring unreadable index cache %s (%s)", path, error)
             return False
+        model_names = [str(name) for name in arrays["model_names"]]
+        if model_names != sorted(self.models):
+            return False
         for key in self._INDEX_ARRAYS:
             setattr(self, key, arrays[key])
-        self.model_names = [str(name) for name in arrays["model_names"]]
+        self.model_names = model_names
         self.excluded = [tuple(row) for row in json.loads(str(arrays["excluded"]))]
-        if self.model_names != sorted(self.models):
-            return False
         log.info("%s/%s: index loaded from %s", self.source, self.split, path)
         return True
 

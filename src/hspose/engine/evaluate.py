@@ -154,20 +154,25 @@ def summarize_seeds(summaries: list[dict]) -> dict:
     return out
 
 
-def _rows_table(rows: dict, keys=("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm")) -> str:
-    """Markdown table of named metric rows (fractions, shown in percent)."""
+TABLE_KEYS = ("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm")
+
+
+def _markdown_table(rows: dict[str, list[str]], keys=TABLE_KEYS) -> str:
+    """Markdown table: one line per named row of already formatted cells under ``keys``."""
     lines = ["| | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    lines += [f"| {name} | " + " | ".join(f"{100 * row[k]:.1f}" for k in keys) + " |" for name, row in rows.items()]
+    lines += [f"| {name} | " + " | ".join(cells) + " |" for name, cells in rows.items()]
     return "\n".join(lines)
 
 
-def _seed_table(stats: dict, keys=("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm")) -> str:
-    lines = ["| | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    for row in ("mean", *CATEGORY_NAMES):
-        if row in stats:
-            lines.append(f"| {row} | " + " | ".join(f"{stats[row][k][0]:.1f} ± {stats[row][k][1]:.1f}" for k in keys)
-                         + " |")
-    return "\n".join(lines)
+def _rows_table(rows: dict, keys=TABLE_KEYS) -> str:
+    """Named metric rows (fractions, shown in percent)."""
+    return _markdown_table({name: [f"{100 * row[k]:.1f}" for k in keys] for name, row in rows.items()}, keys)
+
+
+def _seed_table(stats: dict, keys=TABLE_KEYS) -> str:
+    """Mean ± std per category over seeds (percent, from :func:`summarize_seeds`)."""
+    return _markdown_table({row: [f"{stats[row][k][0]:.1f} ± {stats[row][k][1]:.1f}" for k in keys]
+                            for row in ("mean", *CATEGORY_NAMES) if row in stats}, keys)
 
 
 def render_overlays(config: ExperimentConfig, frames: list[dict], out_dir: Path, count: int, split: str) -> list[Path]:
@@ -240,13 +245,14 @@ def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_d
         if fixed_keep_sets:
             fixed = evaluate_model(model, config, split=split, detections=detections, seed=base_seed,
                                    max_frames=max_frames, progress=progress, fixed_keep_sets=True)
-            rows = {f"random keep-sets (seed {base_seed})": main["metrics"].summary()["mean"],
-                    "fixed keep-sets (exported default)": fixed["metrics"].summary()["mean"]}
+            fixed_summary = fixed["metrics"].summary()
+            rows = {f"random keep-sets (seed {base_seed})": per_seed[0]["mean"],
+                    "fixed keep-sets (exported default)": fixed_summary["mean"]}
             extra["Pooling keep-sets: random per frame vs the exported graph's fixed default (NOCS IoU, mean)"] = \
                 _rows_table(rows)
             (target / "metrics_fixed_keep_sets.json").write_text(
-                json.dumps(fixed["metrics"].summary(), indent=2, ensure_ascii=False))
-            summary.setdefault("fixed_keep_sets", {})[label] = fixed["metrics"].summary()
+                json.dumps(fixed_summary, indent=2, ensure_ascii=False))
+            summary.setdefault("fixed_keep_sets", {})[label] = fixed_summary
         if outlier_ratios:
             curve = {}
             for ratio in outlier_ratios:

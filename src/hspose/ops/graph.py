@@ -16,8 +16,8 @@ def cloud_centroid(points: Tensor) -> Tensor:
     """(B, N, 3) → (B, 1, 3) mean, accumulated in float64 and rounded once to the input dtype.
 
     Every neighbour search ranks the centred cloud, and clouds from quantised depth are full of
-    exact distance ties whose order a one-ulp change of the centroid flips (measured: 1e-3 to
-    3e-3 change of the rotation). Two runtimes (PyTorch, ONNX Runtime) sum a float32 mean in
+    exact distance ties whose order a one-ulp change of the centroid flips (measured: the
+    rotation moves by 2e-4 to 3e-3). Two runtimes (PyTorch, ONNX Runtime) sum a float32 mean in
     different orders and disagree in the last bit; the float64 sum rounded once gives the same
     float32 centroid in both, so both see the same centred cloud bit for bit.
     """

@@ -24,7 +24,7 @@ from hspose.categories import CATEGORY_NAMES, to_nocs_class_id
 from . import writer
 from .detections import DetectionOptions, simulate_detections
 from .meshes import InstanceModel, build_pool
-from .render import PosedMesh, pixel_directions, render, rows_times, table_triangles
+from .render import PosedMesh, pixel_axes, pixel_directions, render, rows_times, table_triangles
 from .scene import INTRINSICS, Intrinsics, SceneLayout, sample_layout, sample_view
 from .sensor import SensorOptions, apply_sensor
 
@@ -105,12 +105,6 @@ class SynthOptions:
             false_positives=self.false_positives,
             outlier_ratio=self.outlier_ratio,
         )
-
-
-def _pixel_axes(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """float32 (W,) x/z and (H,) y/z of the pixel rays (the columns of :func:`pixel_directions`)."""
-    d = pixel_directions(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    return d[: intr.width, 0], d[:: intr.width, 1]
 
 
 def frame_prefix(out_dir: Path, split: str, index: int, frames_per_scene: int) -> tuple[Path, int, int]:
@@ -234,7 +228,7 @@ class FrameMaker:
                 observed = (depth_mm_flat[pix] > 0) & (local[:, 0] > model.handle_x_min)
                 handle = int(observed.sum() >= o.handle_min_pixels * (intr.width * intr.height) / (640 * 480))
             truth_rows.append((i, obj, rotation, translation, diagonal, pixels, handle))
-        color = self._shade(layout, view, result, directions, rng, object_pixels, owner)
+        color = self._shade(layout, view, result, rng, object_pixels, owner)
         truth, gts, gt_for_detections = self._labels(split, truth_rows)
         rel = f"Real/{split}/scene_{scene}/{frame:04d}"
         out = {
@@ -328,18 +322,20 @@ class FrameMaker:
         }
         return truth, gts, gt_for_detections
 
-    def _shade(self, layout, view, result, directions, rng, object_pixels=None, owner=None) -> np.ndarray:
+    def _shade(self, layout, view, result, rng, object_pixels, owner) -> np.ndarray:
         """A Lambert-shaded colour image: instance colours, a wood-grain table, a graded wall.
 
         Works on (H, W) planes, one colour channel at a time (numpy is slow on a trailing axis of 3).
-        ``object_pixels`` (flat indices) and ``owner`` (their object) may come precomputed.
+        ``object_pixels`` (flat indices of object pixels) and ``owner`` (their object) come from ``_assemble``.
         """
         intr = self.intr
         shape = (intr.height, intr.width)
         index = result.index
         n = len(layout.objects)
         hit = index >= 0
-        dx, dy = _pixel_axes(intr)
+        # float32, as the columns of pixel_directions hold them
+        dx, dy = (a.astype(np.float32) for a in pixel_axes(intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
+                                                             intr.height))
         f32 = np.float32
         rotation = view.rotation.astype(f32)
         # Lambert with the (unit) normal turned towards the camera: |n.l| where n faces the viewer.
@@ -380,10 +376,6 @@ class FrameMaker:
             [obj.model.color for obj in layout.objects] + [layout.table_color, layout.wall_color], np.float64
         )
         palette = (palette * 255).astype(f32)
-        if object_pixels is None:
-            flat = index.reshape(-1)
-            object_pixels = np.flatnonzero((flat >= 0) & (flat < n))
-            owner = flat[object_pixels]
         # Sensor grain: a random window of a per-process noise texture (drawing 0.9 M normals per
         # frame would cost more than the ray casting).
         texture = self._grain(shape)

@@ -27,6 +27,7 @@ __all__ = [
     "RenderResult",
     "PosedMesh",
     "pixel_directions",
+    "pixel_axes",
     "render",
     "rows_times",
     "clip_polygon_near",
@@ -91,7 +92,7 @@ def rows_times(points: np.ndarray, matrix: np.ndarray, offset=None) -> np.ndarra
 @lru_cache(maxsize=8)
 def pixel_directions(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> np.ndarray:
     """(H*W, 3) float32 ray directions (z = 1) through integer pixel centres, row-major."""
-    dx, dy = _pixel_axes(fx, fy, cx, cy, width, height)
+    dx, dy = pixel_axes(fx, fy, cx, cy, width, height)
     d = np.empty((height, width, 3), np.float32)
     d[..., 0] = dx[None, :]
     d[..., 1] = dy[:, None]
@@ -102,7 +103,7 @@ def pixel_directions(fx: float, fy: float, cx: float, cy: float, width: int, hei
 
 
 @lru_cache(maxsize=8)
-def _pixel_axes(fx: float, fy: float, cx: float, cy: float, width: int, height: int):
+def pixel_axes(fx: float, fy: float, cx: float, cy: float, width: int, height: int):
     """(W,) x/z and (H,) y/z float64 of the rays: direction of pixel (u, v) = (dx[u], dy[v], 1)."""
     dx = (np.arange(width) - cx) / fx
     dy = (np.arange(height) - cy) / fy
@@ -278,7 +279,7 @@ def _embree_scene(triangles: np.ndarray, key):
 
 
 def _render_embree(meshes, fx, fy, cx, cy, width, height) -> RenderResult:
-    dx, dy = _pixel_axes(fx, fy, cx, cy, width, height)
+    dx, dy = pixel_axes(fx, fy, cx, cy, width, height)
     shape = (height, width)
     depth = np.zeros(height * width)
     index = np.full(height * width, -1, np.int32)
