@@ -18,8 +18,8 @@ def test_training_sample_fields_and_units(prepared_tree):
         s = ds.sample(item)
         assert s.points.shape == (1028, 3) and s.points.dtype == torch.float32
         cat = int(s.category)
-        frame = ds.frames[ds._frame[item]]
-        inst = int(ds._instance_id[item])
+        frame = ds.frames[ds.index.frame[item]]
+        inst = int(ds.index.instance_id[item])
         _, model, scale, R, T = next(o for o in truth[frame] if o[0] == inst)
         assert cat == model.class_id - 1
         # Full extents in metres: the model's metric box (sampled surface points, so within 2 %).
@@ -172,17 +172,17 @@ def test_camera_composed_depth(prepared_tree, tmp_path):
 
 
 def _index(ds):
-    return {key: getattr(ds, key) for key in PoseDataset._INDEX_ARRAYS}
+    return ds.index.arrays()
 
 
 def test_index_cache_round_trip_and_invalidation(prepared_tree, tmp_path, monkeypatch, caplog):
-    import hspose.data.datasets as datasets
+    import hspose.data.index as index_module
 
     root = tmp_path / "t"
     shutil.copytree(prepared_tree[0], root)
     label = root / "Real" / "train" / "scene_1" / "0001_label.pkl"
     first = PoseDataset(root, "Real", "train")
-    caches = list((root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz"))
+    caches = list((root / index_module.INDEX_CACHE_DIR).glob("Real_train_*.npz"))
     assert len(caches) == 1
     fresh = PoseDataset(root, "Real", "train", index_cache=False)
     assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(_index(first).values(),
@@ -192,7 +192,7 @@ def test_index_cache_round_trip_and_invalidation(prepared_tree, tmp_path, monkey
         raise AssertionError(f"label read although the index is cached: {path}")
 
     with monkeypatch.context() as m:
-        m.setattr(datasets, "read_label", no_labels)
+        m.setattr(index_module, "read_label", no_labels)
         cached = PoseDataset(root, "Real", "train")
     assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(_index(cached).values(),
                                                                            _index(fresh).values()))
@@ -204,7 +204,7 @@ def test_index_cache_round_trip_and_invalidation(prepared_tree, tmp_path, monkey
     label.write_bytes(pickle.dumps(data))
     changed = PoseDataset(root, "Real", "train")
     assert len(changed) == len(fresh) - 1 and len(changed.excluded) == len(fresh.excluded) + 1
-    now = list((root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz"))
+    now = list((root / index_module.INDEX_CACHE_DIR).glob("Real_train_*.npz"))
     assert len(now) == 1 and now != caches
 
     # A corrupt cache is rebuilt (and says so), never trusted.
@@ -212,23 +212,23 @@ def test_index_cache_round_trip_and_invalidation(prepared_tree, tmp_path, monkey
     with caplog.at_level("WARNING", logger="hspose"):
         rebuilt = PoseDataset(root, "Real", "train")
     assert "ignoring unreadable index cache" in caplog.text
-    assert np.array_equal(rebuilt._frame, changed._frame)
+    assert np.array_equal(rebuilt.index.frame, changed.index.frame)
 
     # A read-only dataset still indexes, it only warns.
-    shutil.rmtree(root / datasets.INDEX_CACHE_DIR)
+    shutil.rmtree(root / index_module.INDEX_CACHE_DIR)
 
     def refuse(*args, **kwargs):
         raise PermissionError("read-only file system")
 
     with monkeypatch.context() as m, caplog.at_level("WARNING", logger="hspose"):
-        m.setattr(datasets, "atomic_write_bytes", refuse)
+        m.setattr(index_module, "atomic_write_bytes", refuse)
         assert len(PoseDataset(root, "Real", "train")) == len(changed)
     assert "could not write the index cache" in caplog.text
-    assert not (root / datasets.INDEX_CACHE_DIR).exists() or not any((root / datasets.INDEX_CACHE_DIR).iterdir())
+    assert not (root / index_module.INDEX_CACHE_DIR).exists() or not any((root / index_module.INDEX_CACHE_DIR).iterdir())
 
     # An option that shapes the index is part of the fingerprint.
     PoseDataset(root, "Real", "train")
-    before = {p.name for p in (root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz")}
+    before = {p.name for p in (root / index_module.INDEX_CACHE_DIR).glob("Real_train_*.npz")}
     PoseDataset(root, "Real", "train", min_points=51)
-    after = {p.name for p in (root / datasets.INDEX_CACHE_DIR).glob("Real_train_*.npz")}
+    after = {p.name for p in (root / index_module.INDEX_CACHE_DIR).glob("Real_train_*.npz")}
     assert len(before) == len(after) == 1 and before != after

@@ -14,12 +14,14 @@ from pathlib import Path
 import numpy as np
 
 from hspose.data.camera import load_depth, read_png
-from hspose.fileio import atomic_write
+from hspose.fileio import atomic_write, atomic_write_text
+from hspose.nocs_label import LABEL_KEYS, TruthRow, label_dict
 
 __all__ = [
     "MetaEntry",
     "BACKGROUND_ID",
     "LABEL_KEYS",
+    "TruthRow",
     "read_color",
     "read_depth",
     "read_mask",
@@ -29,6 +31,7 @@ __all__ = [
     "read_meta",
     "read_pickle",
     "read_label",
+    "write_label",
     "read_model_points",
     "read_mug_meta",
     "read_gt_pickle",
@@ -41,7 +44,6 @@ __all__ = [
 ]
 
 BACKGROUND_ID = 255  # mask value of background pixels
-LABEL_KEYS = ("class_ids", "bboxes", "scales", "rotations", "translations", "instance_ids", "model_list")
 
 
 @dataclass(frozen=True)
@@ -167,8 +169,14 @@ def write_pickle(path, data) -> None:
     atomic_write(path, lambda handle: pickle.dump(data, handle, protocol=pickle.HIGHEST_PROTOCOL), fsync=False)
 
 
+def write_label(path, rows: list[TruthRow], test_split: bool) -> None:
+    """Write ``<frame>_label.pkl`` (:func:`hspose.nocs_label.label_dict`) atomically."""
+    write_pickle(path, label_dict(rows, test_split))
+
+
 def read_label(path) -> dict:
-    """``<frame>_label.pkl``: the SPD keys, shapes checked, arrays converted to numpy."""
+    """``<frame>_label.pkl`` (:mod:`hspose.nocs_label`): the SPD keys, shapes checked, arrays converted
+    to numpy."""
     data = read_pickle(path, "label pickle", LABEL_KEYS)
     n = len(data["class_ids"])
     out = dict(data)
@@ -302,10 +310,8 @@ def read_list(path) -> list[str]:
 
 
 def write_list(path, lines) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{line}\n" for line in lines))
-    tmp.replace(path)
+    """A list file, written atomically (no fsync: a re-run of ``prepare`` rewrites it)."""
+    atomic_write_text(path, "".join(f"{line}\n" for line in lines), fsync=False)
 
 
 def read_mug_handle(path) -> dict[str, np.ndarray]:
