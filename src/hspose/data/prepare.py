@@ -13,16 +13,17 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
+import os
 import re
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
+from hspose.categories import CATEGORIES, MUG_ID, NUM_CATEGORIES, from_nocs_class_id
 from hspose.data.camera import backproject, intrinsics_for, load_depth
-from hspose.data.datasets import LIST_FILES, MODEL_PICKLES
 from hspose.data.geometry import (
     farthest_point_sampling,
     load_obj,
@@ -31,8 +32,27 @@ from hspose.data.geometry import (
     sample_surface,
     solve_pnp,
 )
+from hspose.data.layout import (
+    COLOR,
+    COORD,
+    DEPTH,
+    LABEL,
+    LIST_FILES,
+    MASK,
+    META,
+    MODEL_PICKLES,
+    MUG_META,
+    PREPARE_MANIFEST,
+    PREPARE_STATE_DIR,
+    SPLITS,
+    frame_file,
+    label_path,
+    mug_handle_path,
+)
 from hspose.data.nocs import (
     BACKGROUND_ID,
+    MetaEntry,
+    TruthRow,
     coord_values,
     mug_handle_lookup,
     read_coord_raw,
@@ -44,21 +64,23 @@ from hspose.data.nocs import (
     read_model_points,
     read_mug_handle,
     read_mug_meta,
+    write_label,
     write_list,
     write_pickle,
 )
 from hspose.data.preprocess import bbox_from_mask
+from hspose.fileio import atomic_write_json, parallel_map
+from hspose.geometry.mug import mug_recentring, recentre_mug_pose
 
 __all__ = ["prepare", "prepare_models", "derive_handle_visibility", "PrepareConfig", "SPLITS", "frame_seed"]
 
 log = logging.getLogger(__name__)
 
-SPLITS = (("CAMERA", "train"), ("CAMERA", "val"), ("Real", "train"), ("Real", "test"))
-MUG_CLASS_ID = 6
-MUG_SYNSET = "03797390"
+MUG_SYNSET = CATEGORIES[MUG_ID].synset
 BROKEN_CAMERA_MUG = "b9be7cfe653740eb7633a2dd89cec754"  # skipped by SPD (improper model)
-STATE_DIR = ".hspose_prepare"
-MANIFEST = "prepare_manifest.json"
+STATE_DIR = PREPARE_STATE_DIR
+MANIFEST = PREPARE_MANIFEST
+FRAME_INPUTS = (META, MASK, DEPTH, COORD)  # what a label is made from; their stamps join the journal
 
 
 @dataclass
@@ -119,32 +141,29 @@ def _model_task(task):
                 raise ValueError(f"{extents_path}: expected 3 box extents ({error})") from None
             points, vertices = points / np.linalg.norm(extents), vertices / np.linalg.norm(extents)
         meta = None
-        if is_mug:
-            # Origin onto the body's symmetry axis (handle along +x), then unit diagonal of 2·max|p|.
-            # Computed from the mesh vertices (the exact tight box) rather than from the 1024 samples,
-            # which under-reach the handle by about 1 %.
-            used = vertices[np.unique(faces)]
-            shift = np.array([(used[:, 2].min() - used[:, 2].max()) / 2 - used[:, 0].min(), 0.0, 0.0])
-            scale = 1.0 / np.linalg.norm(2 * np.abs(used + shift).max(axis=0))
+        if is_mug:  # from the vertices the faces use: the exact tight box
+            shift, scale = mug_recentring(vertices[np.unique(faces)])
             points = (points + shift) * scale
-            meta = [shift, float(scale)]
+            meta = [shift, scale]
         return pickle_name, name, points, meta, None
     except (ValueError, FileNotFoundError) as error:
         return pickle_name, name, None, None, str(error)
 
 
-def prepare_models(root, *, workers: int = 1, config: PrepareConfig | None = None, progress: bool = True):
+def prepare_models(root, *, workers: int = 1, config: PrepareConfig | None = None, progress: bool = True,
+                   redo: bool = False):
     """Write ``obj_models/{camera_train,camera_val,real_train,real_test}.pkl`` and ``mug_meta.pkl``.
 
-    Pickles that exist are kept (resume). Returns the list of dropped models (name, reason)."""
+    Pickles that exist are kept (resume) unless ``redo``. Returns the list of dropped models (name, reason)."""
     root, config = Path(root), config or PrepareConfig()
     out_dir = root / "obj_models"
-    sources = [s for s in _model_sources(root) if not (out_dir / s[0]).is_file()]
+    sources = [s for s in _model_sources(root) if redo or not (out_dir / s[0]).is_file()]
     if not sources:
         return []
-    results = _map(_model_task, [(*s, config) for s in sources], workers, progress, "models")
+    tasks = [(*s, config) for s in sources]
+    results = list(parallel_map(_model_task, tasks, workers=workers, progress=progress, desc="models"))
     tables: dict[str, dict] = {}
-    mug_meta = read_mug_meta(out_dir / "mug_meta.pkl") if (out_dir / "mug_meta.pkl").is_file() else {}
+    mug_meta = read_mug_meta(out_dir / MUG_META) if (out_dir / MUG_META).is_file() and not redo else {}
     dropped = []
     for pickle_name, name, points, meta, error in results:
         tables.setdefault(pickle_name, {})
@@ -156,7 +175,7 @@ def prepare_models(root, *, workers: int = 1, config: PrepareConfig | None = Non
             mug_meta[name] = meta
     for pickle_name, table in tables.items():
         write_pickle(out_dir / pickle_name, dict(sorted(table.items())))
-    write_pickle(out_dir / "mug_meta.pkl", {k: [np.asarray(v[0]), float(v[1])] for k, v in mug_meta.items()})
+    write_pickle(out_dir / MUG_META, {k: [np.asarray(v[0]), float(v[1])] for k, v in mug_meta.items()})
     return dropped
 
 
@@ -220,6 +239,34 @@ def _original_mug_points(context: FrameContext, key, name: str):
     return points / meta[1] - meta[0]
 
 
+class FrameImages(NamedTuple):
+    """Everything ``_label_frame`` reads of one frame."""
+
+    meta: list[MetaEntry]
+    mask: np.ndarray  # (H, W) uint8 instance ids
+    depth: np.ndarray  # (H, W) uint16 mm
+    coord: np.ndarray  # (H, W, 3) uint8 NOCS map as stored
+
+
+class Candidate(NamedTuple):
+    """An instance that passed the filters, before its pose is fitted."""
+
+    entry: MetaEntry
+    pixels: np.ndarray  # (H, W) bool, its mask
+    with_depth: np.ndarray  # (H, W) bool, its mask where depth > 0
+    box: np.ndarray  # (4,) y1 x1 y2 x2
+    count: int  # pixels with depth
+
+
+class FittedPose(NamedTuple):
+    """A pose in the original (not re-centred) NOCS frame, and the GT handle visibility if known."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    handle_reference: int | None
+
+
 def _process_frame(task):
     source, split, rel = task
     context = _CONTEXT
@@ -233,36 +280,45 @@ def _process_frame(task):
         "instances_dropped": [],
         "handle_checks": [],
     }
+    inputs = _input_files(context, source, split, rel)
     try:
         record.update(_label_frame(context, source, split, rel, prefix, record))
     except (ValueError, FileNotFoundError) as error:
         record["reason"] = str(error)
+    record["files"] = {**inputs, **(_stamps(context.root, [label_path(context.root, source, rel)])
+                                    if record["kept"] else {})}
     return record
 
 
-def _label_frame(context: FrameContext, source, split, rel, prefix, record) -> dict:
-    config = context.config
-    key = (source, split)
-    meta = read_meta(f"{prefix}_meta.txt")
-    mask = read_mask(f"{prefix}_mask.png")
-    depth = load_depth(f"{prefix}_depth.png")
-    coord = read_coord_raw(f"{prefix}_coord.png")  # converted per instance pixel, not per image
-    if not (mask.shape == depth.shape == coord.shape[:2]):
+def _read_frame(prefix: Path) -> FrameImages:
+    images = FrameImages(
+        meta=read_meta(f"{prefix}{META}"),
+        mask=read_mask(f"{prefix}{MASK}"),
+        depth=load_depth(f"{prefix}{DEPTH}"),
+        coord=read_coord_raw(f"{prefix}{COORD}"),  # converted per instance pixel, not per image
+    )
+    if not (images.mask.shape == images.depth.shape == images.coord.shape[:2]):
         raise ValueError(
-            f"{prefix}: mask {mask.shape}, depth {depth.shape} and coord {coord.shape[:2]} differ"
+            f"{prefix}: mask {images.mask.shape}, depth {images.depth.shape} and coord "
+            f"{images.coord.shape[:2]} differ"
         )
-    K = context.intrinsics[source]
-    present = set(np.unique(mask).tolist()) - {BACKGROUND_ID}
-    listed = {e.instance_id for e in meta}
-    for unknown in sorted(present - listed):
-        record["instances_dropped"].append({"instance_id": int(unknown), "reason": "mask id not in meta.txt"})
-    instances = []
-    for entry in meta:
-        drop = None
+    return images
+
+
+def _select_instances(context: FrameContext, key, prefix, images: FrameImages, dropped: list) -> list[Candidate]:
+    """The listed instances with a NOCS class, a known model, a sane box and enough depth pixels;
+    the others are appended to ``dropped`` with the reason. A box beyond the size limits fails the frame."""
+    config = context.config
+    present = set(np.unique(images.mask).tolist()) - {BACKGROUND_ID}
+    for unknown in sorted(present - {e.instance_id for e in images.meta}):
+        dropped.append({"instance_id": int(unknown), "reason": "mask id not in meta.txt"})
+    candidates = []
+    for entry in images.meta:
         if entry.class_id == 0:
             continue  # background / distractor object, not a NOCS category
-        if not 1 <= entry.class_id <= 6:
-            drop = f"class id {entry.class_id} outside 1..6"
+        drop = None
+        if not 1 <= entry.class_id <= NUM_CATEGORIES:
+            drop = f"class id {entry.class_id} outside 1..{NUM_CATEGORIES}"
         elif entry.instance_id not in present:
             drop = "listed in meta.txt but absent from the mask"
         elif entry.model_name == BROKEN_CAMERA_MUG:
@@ -270,135 +326,98 @@ def _label_frame(context: FrameContext, source, split, rel, prefix, record) -> d
         elif entry.model_name not in context.models[key]:
             drop = f"model {entry.model_name!r} not in obj_models/{MODEL_PICKLES[key]}"
         if drop is None:
-            inst_mask = mask == entry.instance_id
-            box = bbox_from_mask(inst_mask)
+            pixels = images.mask == entry.instance_id
+            box = bbox_from_mask(pixels)
             if box[3] - box[1] > config.max_box_width or box[2] - box[0] > config.max_box_height:
                 raise ValueError(
-                    f"{prefix}_mask.png: instance {entry.instance_id} box {box.tolist()} exceeds "
+                    f"{prefix}{MASK}: instance {entry.instance_id} box {box.tolist()} exceeds "
                     f"{config.max_box_width}x{config.max_box_height} (rendering error)"
                 )
-            with_depth = inst_mask & (depth > 0)
+            with_depth = pixels & (images.depth > 0)
             count = int(with_depth.sum())
             if count < config.min_depth_pixels:
                 drop = f"{count} pixels with depth (< {config.min_depth_pixels})"
         if drop is not None:
-            record["instances_dropped"].append({"instance_id": entry.instance_id, "reason": drop})
+            dropped.append({"instance_id": entry.instance_id, "reason": drop})
             continue
-        instances.append((entry, inst_mask, with_depth, box, count))
-    if not instances:
-        raise ValueError(
-            f"{prefix}: no instance left"
-            + (
-                " ("
-                + "; ".join(f"{d['instance_id']}: {d['reason']}" for d in record["instances_dropped"])
-                + ")"
-                if record["instances_dropped"]
-                else ""
-            )
-        )
-    rng = np.random.default_rng(frame_seed(config.seed, f"{source}/{rel}"))
-    gt = None
-    if split in ("val", "test"):
-        gt = _read_gt(context, source, split, rel)
-    labels = {
-        k: []
-        for k in (
-            "class_ids",
-            "bboxes",
-            "scales",
-            "rotations",
-            "translations",
-            "instance_ids",
-            "model_list",
-            "handle_visibility",
-            "depth_pixels",
-            "size",
-            "poses",
-        )
-    }
-    used_gt = set()
-    for entry, inst_mask, with_depth, box, count in instances:
-        name = entry.model_name
-        if split in ("val", "test"):
-            pixels = inst_mask
-        else:
-            pixels = with_depth if split == "train" and source == "CAMERA" else inst_mask
-        v, u = np.nonzero(pixels)
-        nocs = coord_values(coord[v, u]) - 0.5
+        candidates.append(Candidate(entry, pixels, with_depth, box, count))
+    if not candidates:
+        reasons = "; ".join(f"{d['instance_id']}: {d['reason']}" for d in dropped)
+        raise ValueError(f"{prefix}: no instance left" + (f" ({reasons})" if reasons else ""))
+    return candidates
+
+
+def _fit_pose(context: FrameContext, key, prefix, images: FrameImages, candidate: Candidate, coords, gt,
+              used_gt: set, rng) -> FittedPose:
+    """GT matching for the test splits, RANSAC similarity for CAMERA train, PnP for Real train."""
+    v, u, nocs = coords
+    K = context.intrinsics[key[0]]
+    if gt is not None:
+        return FittedPose(*_match_gt(gt, candidate.entry, candidate.box, nocs, u, v, K, used_gt, context.config,
+                                     prefix))
+    if key[0] == "CAMERA":
+        s, R, T = _fit_similarity(nocs, images.depth, candidate.with_depth, K, rng, context.config, prefix,
+                                  candidate.entry)
+    else:
+        s, R, T = _fit_pnp(context, nocs, u, v, K, candidate.entry.model_name, prefix, candidate.entry,
+                           images.depth, candidate.with_depth)
+    return FittedPose(s, R, T, None)
+
+
+def _mug_handle(context: FrameContext, key, rel, candidate: Candidate, coords, fitted: FittedPose,
+                checks: list) -> int:
+    """A mug's handle visibility: the test splits keep NOCS's own (what the benchmark scores with),
+    the train splits derive it from the observed coordinates; a known reference joins ``checks``."""
+    v, u, nocs = coords
+    name = candidate.entry.model_name
+    original = _original_mug_points(context, key, name)
+    observed = candidate.with_depth[v, u]  # only pixels the sensor saw count as an observed handle
+    derived = derive_handle_visibility(nocs[observed], original, context.config) if original is not None else 1
+    reference, reference_name = fitted.handle_reference, "gt pickle"
+    if reference is None and context.mug_handle is not None and key == ("Real", "train"):
+        scene, frame = rel.split("/")[-2:]
+        reference, reference_name = mug_handle_lookup(context.mug_handle, scene, frame), "mug_handle.pkl"
+    if reference is not None:
+        checks.append({"instance_id": candidate.entry.instance_id, "derived": derived,
+                       "reference": int(reference), "source": reference_name})
+    return int(reference) if fitted.handle_reference is not None else derived
+
+
+def _instance_coords(key, candidate: Candidate, coord: np.ndarray):
+    """(v, u, centred NOCS (n, 3)) of the pixels a pose is fitted to: CAMERA train fits a similarity
+    to back-projected depth, so only pixels with depth; the others use the whole mask."""
+    pixels = candidate.with_depth if key == ("CAMERA", "train") else candidate.pixels
+    v, u = np.nonzero(pixels)
+    return v, u, coord_values(coord[v, u]) - 0.5
+
+
+def _label_frame(context: FrameContext, source, split, rel, prefix, record) -> dict:
+    key = (source, split)
+    images = _read_frame(prefix)
+    candidates = _select_instances(context, key, prefix, images, record["instances_dropped"])
+    rng = np.random.default_rng(frame_seed(context.config.seed, f"{source}/{rel}"))
+    test_split = split in ("val", "test")
+    gt = _read_gt(context, source, split, rel) if test_split else None
+    used_gt, rows = set(), []
+    for candidate in candidates:
+        entry = candidate.entry
+        coords = _instance_coords(key, candidate, images.coord)
         try:
-            if gt is not None:
-                s, R, T, hv_ref = _match_gt(gt, entry, box, nocs, u, v, K, used_gt, config, prefix)
-            elif source == "CAMERA":
-                s, R, T = _fit_similarity(nocs, depth, with_depth, K, rng, config, prefix, entry)
-                hv_ref = None
-            else:
-                s, R, T = _fit_pnp(context, nocs, u, v, K, name, prefix, entry, depth, with_depth)
-                hv_ref = None
+            fitted = _fit_pose(context, key, prefix, images, candidate, coords, gt, used_gt, rng)
         except ValueError as error:
             record["instances_dropped"].append({"instance_id": entry.instance_id, "reason": str(error)})
             continue
-        handle = 1
-        if entry.class_id == MUG_CLASS_ID:
-            original = _original_mug_points(context, key, name)
-            observed = with_depth[v, u]  # only pixels the sensor saw count as an observed handle
-            derived = (
-                derive_handle_visibility(nocs[observed], original, config) if original is not None else 1
-            )
-            reference = hv_ref
-            reference_name = "gt pickle"
-            if reference is None and context.mug_handle is not None and source == "Real" and split == "train":
-                scene, frame = rel.split("/")[-2:]
-                reference, reference_name = (
-                    mug_handle_lookup(context.mug_handle, scene, frame),
-                    "mug_handle.pkl",
-                )
-            if reference is not None:
-                record["handle_checks"].append(
-                    {
-                        "instance_id": entry.instance_id,
-                        "derived": derived,
-                        "reference": int(reference),
-                        "source": reference_name,
-                    }
-                )
-            # The test splits keep NOCS's own visibility (what the benchmark scores with).
-            handle = int(reference) if (hv_ref is not None) else derived
-            shift, mug_scale = context.mug_meta[name]
-            T = T - s * R @ shift
-            s = s / mug_scale
-        points = context.models[key][name]
-        labels["class_ids"].append(entry.class_id)
-        labels["bboxes"].append(box)
-        labels["scales"].append(s)
-        labels["rotations"].append(R)
-        labels["translations"].append(T)
-        labels["instance_ids"].append(entry.instance_id)
-        labels["model_list"].append(name)
-        labels["handle_visibility"].append(handle)
-        labels["depth_pixels"].append(count)
-        labels["size"].append(2 * np.abs(points).max(axis=0))
-        pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = s * R, T
-        labels["poses"].append(pose)
-    if not labels["class_ids"]:
+        scale, translation, handle = fitted.scale, fitted.translation, 1
+        if from_nocs_class_id(entry.class_id) == MUG_ID:
+            handle = _mug_handle(context, key, rel, candidate, coords, fitted, record["handle_checks"])
+            shift, mug_scale = context.mug_meta[entry.model_name]
+            scale, translation = recentre_mug_pose(scale, fitted.rotation, translation, shift, mug_scale)
+        points = context.models[key][entry.model_name]
+        rows.append(TruthRow(entry.class_id, entry.instance_id, entry.model_name, candidate.box, scale,
+                             fitted.rotation, translation, handle, candidate.count, 2 * np.abs(points).max(axis=0)))
+    if not rows:
         raise ValueError(f"{prefix}: no instance left after pose fitting")
-    n = len(labels["class_ids"])
-    out = {
-        "class_ids": [int(c) for c in labels["class_ids"]],
-        "bboxes": np.asarray(labels["bboxes"], dtype=np.int32).reshape(n, 4),
-        "scales": np.asarray(labels["scales"], dtype=np.float32),
-        "rotations": np.asarray(labels["rotations"], dtype=np.float32),
-        "translations": np.asarray(labels["translations"], dtype=np.float32),
-        "instance_ids": [int(i) for i in labels["instance_ids"]],
-        "model_list": labels["model_list"],
-        "handle_visibility": np.asarray(labels["handle_visibility"], dtype=np.int64),
-        "depth_pixels": np.asarray(labels["depth_pixels"], dtype=np.int64),
-    }
-    if split in ("val", "test"):
-        out["class_ids"] = np.asarray(out["class_ids"], dtype=np.int64)
-        out["size"] = np.asarray(labels["size"], dtype=np.float64)
-        out["poses"] = np.asarray(labels["poses"], dtype=np.float32)
-    write_pickle(f"{prefix}_label.pkl", out)
+    write_label(label_path(context.root, source, rel), rows, test_split)
     return {"kept": True}
 
 
@@ -489,30 +508,6 @@ def _match_gt(gt, entry, box, nocs, u, v, K, used, config, prefix):
 # ------------------------------------------------------------------------------------------ driver
 
 
-def _map(function, tasks, workers, progress, desc, initializer=None, initargs=()):
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(tasks), desc=desc, disable=not progress, unit="item")
-    results = []
-    try:
-        if workers <= 1:
-            if initializer:
-                initializer(*initargs)
-            for task in tasks:
-                results.append(function(task))
-                bar.update()
-        else:
-            ctx = multiprocessing.get_context("fork")
-            with ctx.Pool(workers, initializer=initializer, initargs=initargs) as pool:
-                chunk = max(1, min(16, len(tasks) // (8 * workers)))
-                for result in pool.imap_unordered(function, tasks, chunksize=chunk):
-                    results.append(result)
-                    bar.update()
-    finally:
-        bar.close()
-    return results
-
-
 def _frames_on_disk(root: Path, source: str, split: str) -> list[str]:
     base = root / source / split
     if not base.is_dir():
@@ -521,7 +516,7 @@ def _frames_on_disk(root: Path, source: str, split: str) -> list[str]:
     for folder in base.iterdir():
         if folder.is_dir():
             for p in folder.iterdir():
-                for suffix in ("_meta.txt", "_color.png"):
+                for suffix in (META, COLOR):
                     if p.name.endswith(suffix):
                         prefixes.add(f"{split}/{folder.name}/{p.name[: -len(suffix)]}")
     return sorted(prefixes, key=_natural)
@@ -590,17 +585,17 @@ def validate(root: Path, progress: bool = True) -> dict:
         for rel in tqdm(frames, desc=f"validate {source}/{split}", disable=not progress):
             prefix = root / source / rel
             try:
-                label = read_label(f"{prefix}_label.pkl")
-                for suffix in ("_depth.png", "_mask.png"):
+                label = read_label(f"{prefix}{LABEL}")
+                for suffix in (DEPTH, MASK):
                     if not Path(f"{prefix}{suffix}").is_file():
                         raise FileNotFoundError(f"missing {prefix}{suffix}")
                 missing = [m for m in label["model_list"] if m not in models]
                 if missing:
                     raise ValueError(
-                        f"{prefix}_label.pkl: models not in {MODEL_PICKLES[(source, split)]}: {missing}"
+                        f"{prefix}{LABEL}: models not in {MODEL_PICKLES[(source, split)]}: {missing}"
                     )
                 if split in ("val", "test") and not {"poses", "size"} <= set(label):
-                    raise ValueError(f"{prefix}_label.pkl: test label lacks poses/size")
+                    raise ValueError(f"{prefix}{LABEL}: test label lacks poses/size")
             except (ValueError, FileNotFoundError) as error:
                 problems.append({"file": str(prefix), "reason": str(error)})
     return {"mode": "validate", "frames_listed": counts, "problems": problems}
@@ -622,6 +617,68 @@ def _read_journal(path: Path) -> dict:
     return done
 
 
+def _stamps(root: Path, paths) -> dict:
+    """{path relative to root (GT folders may lie beside it): [size, mtime_ns], or None when missing}."""
+    out = {}
+    for path in paths:
+        name = Path(os.path.relpath(path, root)).as_posix()
+        try:
+            stat = Path(path).stat()
+            out[name] = [stat.st_size, stat.st_mtime_ns]
+        except FileNotFoundError:
+            out[name] = None
+    return out
+
+
+def _input_files(context: FrameContext, source: str, split: str, rel: str) -> dict:
+    """Stamps of everything a frame's label is made from: its images and meta, and its GT pickles."""
+    paths = [frame_file(context.root, source, rel, suffix) for suffix in FRAME_INPUTS]
+    if split in ("val", "test"):
+        paths += _gt_candidates(context, source, split, rel)
+    return _stamps(context.root, paths)
+
+
+def stale_reason(root: Path, record: dict) -> str | None:
+    """Why a journal record no longer describes the files on disk, or None when it still does.
+
+    Cheap: one ``stat`` per recorded file (inputs and label: size and mtime must match the journal),
+    and for a kept frame the label must load. A record from before the journal kept stamps is stale.
+    """
+    files = record.get("files")
+    if files is None:
+        return "the journal has no file stamps for it (written by an older hspose)"
+    current = _stamps(root, [root / name for name in files])
+    for name, stamp in files.items():
+        if current[name] != stamp:
+            what = "missing" if current[name] is None else "restored" if stamp is None else "changed"
+            return f"{root / name} {what} since it was prepared"
+    if record["kept"]:
+        path = label_path(root, record["source"], record["frame"])
+        if Path(os.path.relpath(path, root)).as_posix() not in files:
+            return f"{path} not in the journal"
+        try:
+            read_label(path)
+        except (ValueError, FileNotFoundError) as error:
+            return str(error)
+    return None
+
+
+def _frames_to_do(root: Path, tasks: list, done: dict) -> list:
+    """Tasks without a journal record, or whose record is stale (each stale one is logged, named)."""
+    todo = []
+    for task in tasks:
+        source, _, rel = task
+        record = done.get((source, rel))
+        reason = "not yet prepared" if record is None else stale_reason(root, record)
+        if reason is None:
+            continue
+        if record is not None:
+            log.warning("prepare: redoing %s/%s: %s", source, rel, reason)
+            done.pop((source, rel))
+        todo.append(task)
+    return todo
+
+
 def prepare(
     root,
     *,
@@ -631,8 +688,14 @@ def prepare(
     config: PrepareConfig | None = None,
     progress: bool = True,
     intrinsics: dict | None = None,
+    redo: bool = False,
 ) -> dict:
-    """Prepare (or validate) the tree at ``root``; returns the manifest dict (also written to disk)."""
+    """Prepare (or validate) the tree at ``root``; returns the manifest dict (also written to disk).
+
+    Frames the shard's journal records as done are re-checked (:func:`stale_reason`) and redone when
+    an input or the label changed, went missing or came back; ``redo`` ignores the journal and the
+    model pickles and processes everything again.
+    """
     root, config = Path(root), config or PrepareConfig()
     if not root.is_dir():
         raise FileNotFoundError(f"dataset root not found: {root}")
@@ -645,18 +708,44 @@ def prepare(
         return _merge(root, config)
     if _is_preprocessed(root):
         manifest = validate(root, progress)
-        (root / "prepare_validation.json").write_text(json.dumps(manifest, indent=1))
+        atomic_write_json(root / "prepare_validation.json", manifest, indent=1)
         return manifest
-    dropped_models = prepare_models(root, workers=workers, config=config, progress=progress)
-    models, key_present = {}, []
+    dropped_models = prepare_models(root, workers=workers, config=config, progress=progress, redo=redo)
+    context = _frame_context(root, config, intrinsics)
+    all_frames = {key: _frames_on_disk(root, *key) for key in context.models}
+    tasks = [(s, sp, rel) for (s, sp), frames in all_frames.items() for rel in frames][index::count]
+    journal_path = _journal_path(root, shard)
+    journal_path.parent.mkdir(exist_ok=True)
+    done = {} if redo else _read_journal(journal_path)
+    todo = _frames_to_do(root, tasks, done)
+    log.info(
+        "prepare: %d frames in shard %d/%d, %d already done", len(tasks), index, count, len(tasks) - len(todo)
+    )
+    # The journal is the one file appended to rather than replaced: one JSON line per finished frame,
+    # flushed at once; a line cut by a kill is ignored on reading, so that frame is simply redone.
+    with open(journal_path, "w" if redo else "a") as journal:
+        for result in parallel_map(_process_frame, todo, workers=workers, progress=progress, desc="frames",
+                                   unit="frame", initializer=_set_context, initargs=(context,),
+                                   chunksize=max(1, min(8, len(todo) // (4 * max(1, workers))))):
+            journal.write(json.dumps(result) + "\n")
+            journal.flush()
+            done[(result["source"], result["frame"])] = result
+    manifest_extra = {"models_dropped": dropped_models}
+    if count == 1:
+        return _finish(root, [done[(t[0], t[2])] for t in tasks if (t[0], t[2]) in done], all_frames, manifest_extra)
+    atomic_write_json(root / STATE_DIR / f"models-{index}-of-{count}.json", manifest_extra)
+    return {"mode": "shard", "shard": f"{index}/{count}", "frames": len(tasks)}
+
+
+def _frame_context(root: Path, config: PrepareConfig, intrinsics: dict | None) -> FrameContext:
+    """What every frame task needs, read once: model points of the splits present, mug meta, GT folders."""
+    models = {}
     for key in SPLITS:
         if (root / key[0] / key[1]).is_dir():
             path = root / "obj_models" / MODEL_PICKLES[key]
             models[key] = read_model_points(path) if path.is_file() else {}
-            key_present.append(key)
-    mug_meta_path = root / "obj_models" / "mug_meta.pkl"
-    handle_path = root / "Real" / "train" / "mug_handle.pkl"
-    context = FrameContext(
+    mug_meta_path, handle_path = root / "obj_models" / MUG_META, mug_handle_path(root)
+    return FrameContext(
         root=root,
         config=config,
         intrinsics=intrinsics or {s: intrinsics_for(root, s) for s in ("Real", "CAMERA")},
@@ -666,57 +755,6 @@ def prepare(
         mug_handle=read_mug_handle(handle_path) if handle_path.is_file() else None,
         model_extents=_read_extents(root),
     )
-    all_frames = {key: _frames_on_disk(root, *key) for key in key_present}
-    tasks = [(s, sp, rel) for (s, sp), frames in all_frames.items() for rel in frames]
-    tasks = tasks[index::count]
-    journal_path = _journal_path(root, shard)
-    journal_path.parent.mkdir(exist_ok=True)
-    done = _read_journal(journal_path)
-    todo = [
-        t
-        for t in tasks
-        if (t[0], t[2]) not in done
-        or (done[(t[0], t[2])]["kept"] and not (root / t[0] / f"{t[2]}_label.pkl").is_file())
-    ]
-    log.info(
-        "prepare: %d frames in shard %d/%d, %d already done", len(tasks), index, count, len(tasks) - len(todo)
-    )
-    with open(journal_path, "a") as journal:
-
-        def record(result):
-            journal.write(json.dumps(result) + "\n")
-            journal.flush()
-            done[(result["source"], result["frame"])] = result
-
-        _run_frames(todo, workers, progress, context, record)
-    manifest_extra = {"models_dropped": dropped_models}
-    if count == 1:
-        return _finish(
-            root, [done[(t[0], t[2])] for t in tasks if (t[0], t[2]) in done], all_frames, manifest_extra
-        )
-    (root / STATE_DIR / f"models-{index}-of-{count}.json").write_text(json.dumps(manifest_extra))
-    return {"mode": "shard", "shard": f"{index}/{count}", "frames": len(tasks)}
-
-
-def _run_frames(tasks, workers, progress, context, record) -> None:
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(tasks), desc="frames", disable=not progress, unit="frame")
-    try:
-        if workers <= 1 or len(tasks) < 2:
-            _set_context(context)
-            for task in tasks:
-                record(_process_frame(task))
-                bar.update()
-        else:
-            ctx = multiprocessing.get_context("fork")
-            chunk = max(1, min(8, len(tasks) // (4 * workers)))
-            with ctx.Pool(workers, initializer=_set_context, initargs=(context,)) as pool:
-                for result in pool.imap_unordered(_process_frame, tasks, chunksize=chunk):
-                    record(result)
-                    bar.update()
-    finally:
-        bar.close()
 
 
 def _finish(root: Path, records: list[dict], all_frames: dict, extra: dict) -> dict:
@@ -755,7 +793,7 @@ def _finish(root: Path, records: list[dict], all_frames: dict, extra: dict) -> d
     for name, (agree, total) in checks.items():
         manifest["handle_visibility"][name] = {"agree": agree, "total": total, "agreement": agree / total}
         log.info("mug handle visibility, derived %s: %d/%d agree", name, agree, total)
-    (root / MANIFEST).write_text(json.dumps(manifest, indent=1, default=str))
+    atomic_write_json(root / MANIFEST, manifest, indent=1, default=str)
     return manifest
 
 

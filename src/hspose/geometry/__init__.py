@@ -1,1 +1,9 @@
-"""Rigid-body, box and camera maths (torch/numpy only, no learning)."""
+"""Rigid-body, box and camera maths (torch/numpy only, no learning).
+
+Modules: ``rotation`` (axes → rotation matrices), ``camera`` (pinhole intrinsics), ``mug`` (SPD's
+mug re-centring, :func:`mug_recentring`).
+"""
+
+from hspose.geometry.mug import mug_recentring, recentre_mug_pose
+
+__all__ = ["mug_recentring", "recentre_mug_pose"]
