@@ -224,7 +224,8 @@ def test_index_cache_round_trip_and_invalidation(prepared_tree, tmp_path, monkey
         m.setattr(index_module, "atomic_write_bytes", refuse)
         assert len(PoseDataset(root, "Real", "train")) == len(changed)
     assert "could not write the index cache" in caplog.text
-    assert not (root / index_module.INDEX_CACHE_DIR).exists() or not any((root / index_module.INDEX_CACHE_DIR).iterdir())
+    cache_dir = root / index_module.INDEX_CACHE_DIR
+    assert not cache_dir.exists() or not any(cache_dir.iterdir())
 
     # An option that shapes the index is part of the fingerprint.
     PoseDataset(root, "Real", "train")

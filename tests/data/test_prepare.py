@@ -130,3 +130,90 @@ def test_wrong_root(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a NOCS root"):
         prepare(tmp_path, progress=False)
     assert cli_main(["prepare", "--root", str(tmp_path / "missing")]) == 2
+
+
+def _labels(root):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*_label.pkl"))}
+
+
+def _listed_frames_are_whole(root):
+    for source, split in (("Real", "train"), ("Real", "test"), ("CAMERA", "train")):
+        listed = root / source / f"{split}_list.txt"
+        for rel in read_list(listed):
+            read_label(root / source / f"{rel}_label.pkl")  # loads
+            assert (root / source / f"{rel}_depth.png").is_file() and (root / source / f"{rel}_mask.png").is_file()
+
+
+def test_rerun_rechecks_done_frames_and_redoes_broken_or_restored_ones(raw_tree, tmp_path, caplog):
+    root = tmp_path / "t"
+    shutil.copytree(raw_tree[0], root)
+    first = prepare(root, progress=False)
+    assert first["frames_dropped"] == [] and first["frames_redone"] == []
+    good = _labels(root)
+    # Nothing changed: nothing is redone, and no label is rewritten.
+    stamps = {p: p.stat().st_mtime_ns for p in root.rglob("*_label.pkl")}
+    assert prepare(root, progress=False)["frames_redone"] == []
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*_label.pkl")} == stamps
+
+    scene = root / "Real" / "train" / "scene_1"
+    depth = (scene / "0000_depth.png").read_bytes()
+    (scene / "0000_depth.png").unlink()
+    (root / "Real" / "test" / "scene_1" / "0000_meta.txt").write_text("1 one bottle\n")  # corrupt
+    label = root / "CAMERA" / "train" / "00000" / "0000_label.pkl"
+    label.write_bytes(label.read_bytes()[:40])  # truncated
+    with caplog.at_level("WARNING", logger="hspose"):
+        manifest = prepare(root, progress=False)
+    redone = {r["frame"]: r["reason"] for r in manifest["frames_redone"]}
+    assert set(redone) == {"Real/train/scene_1/0000", "Real/test/scene_1/0000", "CAMERA/train/00000/0000"}
+    assert "0000_depth.png missing" in redone["Real/train/scene_1/0000"]
+    assert "0000_meta.txt changed" in redone["Real/test/scene_1/0000"]
+    assert "0000_label.pkl changed" in redone["CAMERA/train/00000/0000"]
+    assert all(frame in caplog.text for frame in ("scene_1/0000", "00000/0000"))
+    dropped = {d["frame"]: d["reason"] for d in manifest["frames_dropped"]}
+    assert set(dropped) == {"Real/train/scene_1/0000", "Real/test/scene_1/0000"}
+    assert "0000_depth.png" in dropped["Real/train/scene_1/0000"]
+    assert "0000_meta.txt" in dropped["Real/test/scene_1/0000"]
+    assert _labels(root)["CAMERA/train/00000/0000_label.pkl"] == good["CAMERA/train/00000/0000_label.pkl"]
+    assert read_list(root / "Real" / "train_list.txt") == ["train/scene_1/0001"]
+    assert read_list(root / "Real" / "test_list.txt") == []
+    _listed_frames_are_whole(root)
+
+    # The depth comes back (and the meta is repaired): both frames are redone and listed again.
+    (scene / "0000_depth.png").write_bytes(depth)
+    shutil.copy(raw_tree[0] / "Real" / "test" / "scene_1" / "0000_meta.txt", root / "Real" / "test" / "scene_1")
+    manifest = prepare(root, progress=False)
+    redone = {r["frame"]: r["reason"] for r in manifest["frames_redone"]}
+    assert set(redone) == {"Real/train/scene_1/0000", "Real/test/scene_1/0000"}
+    assert "0000_depth.png restored" in redone["Real/train/scene_1/0000"]
+    assert manifest["frames_dropped"] == [] and _labels(root) == good
+    _listed_frames_are_whole(root)
+
+
+def test_a_label_that_no_longer_loads_is_redone_even_with_its_stamp(raw_tree, tmp_path):
+    root = tmp_path / "t"
+    shutil.copytree(raw_tree[0], root)
+    prepare(root, progress=False)
+    label = root / "Real" / "train" / "scene_1" / "0001_label.pkl"
+    good, stat = label.read_bytes(), label.stat()
+    label.write_bytes(b"\0" * len(good))  # same size ...
+    import os
+
+    os.utime(label, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # ... and time: only loading tells
+    manifest = prepare(root, progress=False)
+    assert [r["frame"] for r in manifest["frames_redone"]] == ["Real/train/scene_1/0001"]
+    assert "corrupt label pickle" in manifest["frames_redone"][0]["reason"]
+    assert label.read_bytes() == good
+
+
+def test_redo_prepares_everything_again(raw_tree, tmp_path, capsys):
+    root = tmp_path / "t"
+    shutil.copytree(raw_tree[0], root)
+    prepare(root, progress=False)
+    good = _labels(root)
+    stamps = {p: p.stat().st_mtime_ns for p in [*root.rglob("*_label.pkl"), *root.glob("obj_models/*.pkl")]}
+    assert cli_main(["prepare", "--root", str(root), "--redo", "--no-progress"]) == 0
+    assert "frames kept" in capsys.readouterr().out
+    assert all(p.stat().st_mtime_ns != t for p, t in stamps.items())  # every label and model pickle rewritten
+    assert _labels(root) == good
+    journal = (root / ".hspose_prepare" / "shard-0-of-1.jsonl").read_text().splitlines()
+    assert len(journal) == sum(1 for _ in root.rglob("*_meta.txt"))  # the old journal was replaced

@@ -36,6 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the RANSAC and model sampling (default 0)"
     )
+    parser.add_argument(
+        "--redo",
+        action="store_true",
+        help="ignore the journal and the model pickles and prepare every frame and model again "
+        "(without it, frames already done are re-checked and only changed or broken ones redone)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -49,6 +55,7 @@ def run(args) -> int:
         merge=args.merge,
         config=PrepareConfig(seed=args.seed),
         progress=not args.no_progress,
+        redo=args.redo,
     )
     if manifest["mode"] == "validate":
         print(f"validated {manifest['frames_listed']}: {len(manifest['problems'])} problem(s)")
@@ -61,6 +68,8 @@ def run(args) -> int:
             "run with --merge when all are done"
         )
         return 0
+    for redone in manifest.get("frames_redone", []):
+        print(f"redone {redone['frame']}: {redone['reason']}")
     for split, counts in manifest["splits"].items():
         print(f"{split}: {counts['kept']}/{counts['frames']} frames kept")
     print(

@@ -663,9 +663,10 @@ def stale_reason(root: Path, record: dict) -> str | None:
     return None
 
 
-def _frames_to_do(root: Path, tasks: list, done: dict) -> list:
-    """Tasks without a journal record, or whose record is stale (each stale one is logged, named)."""
-    todo = []
+def _frames_to_do(root: Path, tasks: list, done: dict) -> tuple[list, list]:
+    """Tasks without a journal record or whose record is stale, and ``{"frame", "reason"}`` of each
+    stale one (also logged, named)."""
+    todo, redone = [], []
     for task in tasks:
         source, _, rel = task
         record = done.get((source, rel))
@@ -674,9 +675,10 @@ def _frames_to_do(root: Path, tasks: list, done: dict) -> list:
             continue
         if record is not None:
             log.warning("prepare: redoing %s/%s: %s", source, rel, reason)
+            redone.append({"frame": f"{source}/{rel}", "reason": reason})
             done.pop((source, rel))
         todo.append(task)
-    return todo
+    return todo, redone
 
 
 def prepare(
@@ -717,7 +719,7 @@ def prepare(
     journal_path = _journal_path(root, shard)
     journal_path.parent.mkdir(exist_ok=True)
     done = {} if redo else _read_journal(journal_path)
-    todo = _frames_to_do(root, tasks, done)
+    todo, redone = _frames_to_do(root, tasks, done)
     log.info(
         "prepare: %d frames in shard %d/%d, %d already done", len(tasks), index, count, len(tasks) - len(todo)
     )
@@ -730,7 +732,7 @@ def prepare(
             journal.write(json.dumps(result) + "\n")
             journal.flush()
             done[(result["source"], result["frame"])] = result
-    manifest_extra = {"models_dropped": dropped_models}
+    manifest_extra = {"models_dropped": dropped_models, "frames_redone": redone}
     if count == 1:
         return _finish(root, [done[(t[0], t[2])] for t in tasks if (t[0], t[2]) in done], all_frames, manifest_extra)
     atomic_write_json(root / STATE_DIR / f"models-{index}-of-{count}.json", manifest_extra)
@@ -804,9 +806,10 @@ def _merge(root: Path, config: PrepareConfig) -> dict:
     records = {}
     for path in journals:
         records.update(_read_journal(path))
-    extra = {"models_dropped": []}
+    extra = {"models_dropped": [], "frames_redone": []}
     for path in sorted((root / STATE_DIR).glob("models-*-of-*.json")):
-        extra["models_dropped"].extend(read_json(path).get("models_dropped", []))
+        for key in extra:
+            extra[key].extend(read_json(path).get(key, []))
     all_frames = {key: _frames_on_disk(root, *key) for key in SPLITS if (root / key[0] / key[1]).is_dir()}
     return _finish(root, list(records.values()), all_frames, extra)
 
