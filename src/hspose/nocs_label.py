@@ -13,12 +13,20 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["LABEL_KEYS", "OPTIONAL_LABEL_KEYS", "TEST_LABEL_KEYS", "TruthRow", "label_dict"]
+__all__ = ["LABEL_KEYS", "OPTIONAL_LABEL_KEYS", "TEST_LABEL_KEYS", "TruthRow", "label_dict", "similarity_matrix"]
 
 # Keys every label has (SPD's), the ones hspose adds when known, and the test splits' extras.
 LABEL_KEYS = ("class_ids", "bboxes", "scales", "rotations", "translations", "instance_ids", "model_list")
 OPTIONAL_LABEL_KEYS = ("handle_visibility", "depth_pixels")
 TEST_LABEL_KEYS = ("size", "poses")
+
+
+def similarity_matrix(scale: float, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """(4, 4) float64 sRT: ``[[scale · rotation, translation], [0, 0, 0, 1]]`` (NOCS's ``gt_RTs``, SPD's ``poses``)."""
+    pose = np.eye(4)
+    pose[:3, :3] = scale * np.asarray(rotation)
+    pose[:3, 3] = translation
+    return pose
 
 
 class TruthRow(NamedTuple):
@@ -37,10 +45,7 @@ class TruthRow(NamedTuple):
 
     def pose(self) -> np.ndarray:
         """(4, 4) sRT."""
-        pose = np.eye(4)
-        pose[:3, :3] = self.scale * np.asarray(self.rotation)
-        pose[:3, 3] = self.translation
-        return pose
+        return similarity_matrix(self.scale, self.rotation, self.translation)
 
 
 def label_dict(rows: Sequence[TruthRow], test_split: bool) -> dict:

@@ -9,8 +9,8 @@ import pytest
 from PIL import Image
 
 from hspose.categories import CATEGORY_NAMES, NUM_CATEGORIES
-from hspose.synth import generate_dataset, mug_recentring
-from hspose.synth.meshes import build_pool
+from hspose.geometry import mug_recentring
+from hspose.synth import generate_dataset
 
 SMALL = dict(
     width=160,
@@ -166,9 +166,7 @@ def test_back_projection_lands_on_the_mesh_and_matches_coord_and_truth(exact):
             rot = truth["rotations"][k].astype(np.float64)
             nocs = (cam - truth["translations"][k]) @ rot / truth["scales"][k]  # R^T (p - T) / s
             if int(truth["class_ids"][k]) == MUG:  # truth is in SPD's re-centred mug frame
-                from hspose.synth.meshes import InstanceModel
-
-                shift, scale = mug_recentring(InstanceModel(name, 5, vertices, faces, np.ones(3)))
+                shift, scale = mug_recentring(vertices / np.linalg.norm(np.ptp(vertices, axis=0)))
                 nocs = nocs / scale - shift
             local = nocs * diagonal
             # On the surface: mm depth quantisation moves a point at most 0.5 mm along its ray.
@@ -273,14 +271,6 @@ def test_mug_handle_pickle_and_outlier_ratio(tmp_path):
     da = pickle.load(open(tmp_path / "a/segmentation_results/REAL275/results_test_scene_1_0000.pkl", "rb"))
     db = pickle.load(open(tmp_path / "b/segmentation_results/REAL275/results_test_scene_1_0000.pkl", "rb"))
     assert db["pred_masks"].sum() > 1.2 * da["pred_masks"].sum()
-
-
-def test_mug_recentring_puts_the_body_axis_at_the_origin():
-    mug = [m for m in build_pool("test", 1, seed=0) if m.category == CATEGORY_NAMES.index("mug")][0]
-    shift, scale = mug_recentring(mug)
-    diagonal = np.linalg.norm(mug.extents)
-    assert shift[0] * diagonal == pytest.approx(-mug.body_axis_x, abs=1e-5)
-    assert np.linalg.norm(2 * np.abs((mug.vertices / diagonal + shift) * scale).max(0)) == pytest.approx(1.0)
 
 
 def test_bad_arguments_are_rejected(tmp_path):

@@ -5,7 +5,7 @@ frames, meta files, object models, NOCS ground-truth pickles, Mask R-CNN-like de
 and the generator's own truth labels; see docs/synthetic-data.md.
 """
 
-from .generate import FrameMaker, SynthOptions, frame_prefix, generate_dataset, mug_recentring
+from .generate import FrameMaker, SynthOptions, frame_prefix, generate_dataset
 from .meshes import InstanceModel, build_pool, make_category_mesh, make_distractor_mesh
 from .render import render
 from .scene import INTRINSICS, Intrinsics
@@ -16,7 +16,6 @@ __all__ = [
     "SynthOptions",
     "FrameMaker",
     "frame_prefix",
-    "mug_recentring",
     "InstanceModel",
     "build_pool",
     "make_category_mesh",

@@ -15,25 +15,29 @@ import os
 import pickle
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 import hspose
-from hspose.categories import CATEGORY_NAMES, to_nocs_class_id
+from hspose.categories import MUG_ID, from_nocs_class_id, to_nocs_class_id
+from hspose.fileio import parallel_map
+from hspose.geometry.mug import mug_recentring, recentre_mug_pose
+from hspose.nocs_label import TruthRow, label_dict, similarity_matrix
 
 from . import writer
-from .detections import DetectionOptions, simulate_detections
+from .detections import DetectionOptions, mask_bbox, simulate_detections
 from .meshes import InstanceModel, build_pool
-from .render import PosedMesh, pixel_axes, pixel_directions, render, rows_times, table_triangles
-from .scene import INTRINSICS, Intrinsics, SceneLayout, sample_layout, sample_view
+from .render import PosedMesh, RenderResult, pixel_directions, render, rows_times, table_triangles
+from .scene import INTRINSICS, CameraView, Intrinsics, SceneLayout, sample_layout, sample_view
 from .sensor import SensorOptions, apply_sensor
+from .shade import grain_texture, shade
 
-__all__ = ["SynthOptions", "generate_dataset", "FrameMaker", "frame_prefix", "mug_recentring"]
+__all__ = ["SynthOptions", "generate_dataset", "FrameMaker", "frame_prefix"]
 
 log = logging.getLogger(__name__)
 FORMAT = "hspose-synth/1"
 SPLIT_CODES = {"train": 1, "test": 2}
-MUG = CATEGORY_NAMES.index("mug")
 MIN_PIXELS = 64  # SPD drops instances with fewer depth pixels; truth follows the same rule
 _IMAGE_STYLES = {"color": "photo", "depth": "photo", "mask": "runs", "coord": "labels"}  # writer.PNG_STYLES
 
@@ -113,16 +117,40 @@ def frame_prefix(out_dir: Path, split: str, index: int, frames_per_scene: int) -
     return Path(out_dir) / "Real" / split / f"scene_{scene}" / f"{frame:04d}", scene, frame
 
 
-def mug_recentring(model: InstanceModel) -> tuple[np.ndarray, float]:
-    """SPD's mug fix in NOCS units: (shift (3,), scale) with p' = (p + shift) * scale.
+class FrameKey(NamedTuple):
+    split: str
+    index: int  # frame number within the split
+    scene: int  # 1-based
+    frame: int  # within the scene
 
-    shift_x = (min z - max z)/2 - min x puts the body axis at the origin; scale makes the
-    diagonal of 2*max|p + shift| equal to 1. Computed from the mesh vertices (the exact tight box).
-    """
-    p = model.vertices / np.linalg.norm(model.extents)
-    shift = np.array([(p[:, 2].min() - p[:, 2].max()) / 2 - p[:, 0].min(), 0.0, 0.0])
-    size = 2 * np.abs(p + shift).max(axis=0)
-    return shift, float(1.0 / np.linalg.norm(size))
+
+class ObjectPose(NamedTuple):
+    """X_cam = rotation @ X_obj + translation."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+
+
+@dataclasses.dataclass
+class RenderedView:
+    """One accepted view of a layout: the object poses, the ray cast and the sensor's depth."""
+
+    layout: SceneLayout
+    view: CameraView
+    poses: list[ObjectPose]
+    result: RenderResult
+    depth_mm: np.ndarray  # (H, W) uint16, after the sensor model
+    counts: list[int]  # pixels with depth per object (0 for distractors)
+
+
+class VisibleObject(NamedTuple):
+    """A category object with enough depth pixels: what its label row is made from."""
+
+    instance_id: int
+    model: InstanceModel
+    pose: ObjectPose
+    pixels: np.ndarray  # (H, W) bool
+    handle_visibility: int
 
 
 class FrameMaker:
@@ -135,6 +163,7 @@ class FrameMaker:
         self.options = options
         self.pools = pools
         self._layouts: dict = {}
+        self._grain_texture: np.ndarray | None = None  # grain_texture(seed, shape), drawn once per process
 
     def layout(self, split: str, scene: int) -> SceneLayout:
         key = (split, scene)
@@ -160,37 +189,39 @@ class FrameMaker:
         """Everything about one frame, in memory: images, poses, truth, detections."""
         o, intr = self.options, self.intr
         _, scene, frame = frame_prefix(self.out_dir, split, index, o.frames_per_scene)
+        key = FrameKey(split, index, scene, frame)
         layout = self.layout(split, scene)
         rng = np.random.default_rng([self.seed, SPLIT_CODES[split], scene, frame])
         directions = pixel_directions(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
         for _attempt in range(6):
-            view = sample_view(layout, intr, rng, o.distance, o.elevation_deg)
-            poses, meshes = [], []
-            for obj in layout.objects:
-                rotation = view.rotation @ obj.rotation
-                translation = view.rotation @ (obj.position - view.eye)
-                poses.append((rotation, translation))
-                # Posed rather than transformed: embree keeps one acceleration structure per model.
-                meshes.append(PosedMesh(obj.model.triangles, rotation, translation, key=obj.model.name))
-            h = layout.table_half_size
-            corners = np.array([[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h]], np.float64)
-            meshes.append(table_triangles((corners - view.eye) @ view.rotation.T))
-            result = render(meshes, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, o.backend)
-            depth_mm = apply_sensor(result.depth, result.normal, directions, intr.fx, o.sensor(), rng)
-            n = len(layout.objects)
-            seen = np.bincount(result.index[depth_mm > 0] + 1, minlength=n + 2)[1:]
-            counts = [0 if obj.is_distractor else int(seen[i]) for i, obj in enumerate(layout.objects)]
-            if max(counts, default=0) >= MIN_PIXELS:
+            rendered = self._render_view(layout, directions, rng)
+            if max(rendered.counts, default=0) >= MIN_PIXELS:
                 break
-        return self._assemble(
-            split, scene, frame, index, layout, view, poses, result, depth_mm, counts, directions, rng
-        )
+        return self._assemble(key, rendered, directions, rng)
 
-    def _assemble(
-        self, split, scene, frame, index, layout, view, poses, result, depth_mm, counts, directions, rng
-    ) -> dict:
+    def _render_view(self, layout: SceneLayout, directions: np.ndarray, rng) -> RenderedView:
+        o, intr = self.options, self.intr
+        view = sample_view(layout, intr, rng, o.distance, o.elevation_deg)
+        poses, meshes = [], []
+        for obj in layout.objects:
+            pose = ObjectPose(view.rotation @ obj.rotation, view.rotation @ (obj.position - view.eye))
+            poses.append(pose)
+            # Posed rather than transformed: embree keeps one acceleration structure per model.
+            meshes.append(PosedMesh(obj.model.triangles, pose.rotation, pose.translation, key=obj.model.name))
+        h = layout.table_half_size
+        corners = np.array([[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h]], np.float64)
+        meshes.append(table_triangles((corners - view.eye) @ view.rotation.T))
+        result = render(meshes, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, o.backend)
+        depth_mm = apply_sensor(result.depth, result.normal, directions, intr.fx, o.sensor(), rng)
+        n = len(layout.objects)
+        seen = np.bincount(result.index[depth_mm > 0] + 1, minlength=n + 2)[1:]
+        counts = [0 if obj.is_distractor else int(seen[i]) for i, obj in enumerate(layout.objects)]
+        return RenderedView(layout, view, poses, result, depth_mm, counts)
+
+    def _assemble(self, key: FrameKey, rendered: RenderedView, directions: np.ndarray, rng) -> dict:
         o, intr = self.options, self.intr
         shape = (intr.height, intr.width)
+        layout, result = rendered.layout, rendered.result
         n = len(layout.objects)
         # The pixels of every object, grouped by object (ascending pixel order within each).
         label = result.index.reshape(-1)
@@ -202,9 +233,8 @@ class FrameMaker:
         instance_map = np.full(shape[0] * shape[1], 255, np.uint8)
         instance_map[object_pixels] = owner + 1
         coord = np.zeros((shape[0] * shape[1], 3), np.uint8)
-        depth_flat, depth_mm_flat = result.depth.reshape(-1), depth_mm.reshape(-1)
-        truth_rows, distractor_masks = [], []
-        meta_lines = []
+        depth_flat, depth_mm_flat = result.depth.reshape(-1), rendered.depth_mm.reshape(-1)
+        visible, distractor_masks, meta_lines = [], [], []
         for i, obj in enumerate(layout.objects):
             model = obj.model
             pix = object_pixels[bounds[i] : bounds[i + 1]]
@@ -216,190 +246,70 @@ class FrameMaker:
             if obj.is_distractor:
                 distractor_masks.append(pixels)
                 continue
-            rotation, translation = poses[i]
-            diagonal = float(np.linalg.norm(model.extents))
+            pose = rendered.poses[i]
             points = depth_flat[pix, None] * directions[pix]
-            local = rows_times(points, rotation, -(translation @ rotation))  # R^T (p - t), object frame
-            coord[pix] = writer.encode_coord(local / diagonal + 0.5)
-            if counts[i] < MIN_PIXELS:
+            local = rows_times(points, pose.rotation, -(pose.translation @ pose.rotation))  # R^T (p - t)
+            coord[pix] = writer.encode_coord(local / float(np.linalg.norm(model.extents)) + 0.5)
+            if rendered.counts[i] < MIN_PIXELS:
                 continue
             handle = 1
-            if model.category == MUG:
+            if model.category == MUG_ID:
                 observed = (depth_mm_flat[pix] > 0) & (local[:, 0] > model.handle_x_min)
                 handle = int(observed.sum() >= o.handle_min_pixels * (intr.width * intr.height) / (640 * 480))
-            truth_rows.append((i, obj, rotation, translation, diagonal, pixels, handle))
-        color = self._shade(layout, view, result, rng, object_pixels, owner)
-        truth, gts, gt_for_detections = self._labels(split, truth_rows)
-        rel = f"Real/{split}/scene_{scene}/{frame:04d}"
+            visible.append(VisibleObject(i + 1, obj.model, pose, pixels, handle))
+        if self._grain_texture is None:
+            self._grain_texture = grain_texture(self.seed, shape)
+        color = shade(layout, rendered.view, result, intr, self._grain_texture, rng, object_pixels, owner)
         out = {
             "color": color,
-            "depth": depth_mm,
+            "depth": rendered.depth_mm,
             "mask": writer.encode_mask(instance_map.reshape(shape)),
             "coord": coord.reshape(*shape, 3),
             "meta": "\n".join(meta_lines) + "\n",
-            "truth": truth,
+            "truth": _truth(visible, key.split == "test"),
         }
-        if split == "test":
-            gts.update(image_path=rel, image_id=index)
-            out["gts"] = gts
-            masks = [row[5] for row in truth_rows]
-            det = simulate_detections(
-                masks,
-                [to_nocs_class_id(r[1].model.category) for r in truth_rows],
-                depth_mm,
-                distractor_masks,
-                rng,
-                o.detection(),
-            )
-            det.update(gt_for_detections)
-            det["image_path"] = rel
-            out["detections"] = det
+        if key.split == "test":
+            out.update(self._test_files(key, visible, rendered.depth_mm, distractor_masks, out["truth"], rng))
         return out
 
-    def _labels(self, split, rows):
-        """Truth in the units and frame of SPD's ``_label.pkl`` (mugs re-centred), and the NOCS GT."""
-        bboxes, scales, rotations, translations, class_ids, inst_ids, models = [], [], [], [], [], [], []
-        handle, sizes, size_nocs, poses, gt_rts, gt_scales = [], [], [], [], [], []
-        from .detections import mask_bbox
-
-        for i, obj, rotation, translation, diagonal, pixels, vis in rows:
-            model = obj.model
-            scale, t = diagonal, translation.copy()
-            unit_size = model.extents / diagonal
-            sRT = np.eye(4)
-            sRT[:3, :3] = diagonal * rotation
-            sRT[:3, 3] = translation
-            gt_rts.append(sRT)
-            gt_scales.append(unit_size)
-            if model.category == MUG:
-                shift, mug_scale = mug_recentring(model)
-                t = translation - diagonal * rotation @ shift
-                scale = diagonal / mug_scale
-                unit_size = 2 * np.abs((model.vertices / diagonal + shift) * mug_scale).max(axis=0)
-            pose = np.eye(4)
-            pose[:3, :3] = scale * rotation
-            pose[:3, 3] = t
-            bboxes.append(mask_bbox(pixels))
-            scales.append(scale)
-            rotations.append(rotation)
-            translations.append(t)
-            class_ids.append(to_nocs_class_id(model.category))
-            inst_ids.append(i + 1)
-            models.append(model.name)
-            handle.append(vis)
-            sizes.append(model.extents)
-            size_nocs.append(unit_size)
-            poses.append(pose)
-        n = len(rows)
-        truth = {
-            "class_ids": class_ids if split == "train" else np.asarray(class_ids, np.int64),
-            "instance_ids": inst_ids,
-            "model_list": models,
-            "bboxes": np.asarray(bboxes, np.int32).reshape(n, 4),
-            "scales": np.asarray(scales, np.float32).reshape(n),
-            "rotations": np.asarray(rotations, np.float32).reshape(n, 3, 3),
-            "translations": np.asarray(translations, np.float32).reshape(n, 3),
-            "handle_visibility": np.asarray(handle, np.int64).reshape(n),
-            "sizes": np.asarray(sizes, np.float32).reshape(n, 3),
-        }
-        if split == "test":
-            truth["size"] = np.asarray(size_nocs, np.float64).reshape(n, 3)
-            truth["poses"] = np.asarray(poses, np.float32).reshape(n, 4, 4)
+    def _test_files(self, key: FrameKey, visible: list[VisibleObject], depth_mm, distractor_masks, truth, rng):
+        """The NOCS GT pickle (original mug frame) and the simulated detections (label poses)."""
+        rel = f"Real/{key.split}/scene_{key.scene}/{key.frame:04d}"
+        n = len(visible)
+        class_ids = np.asarray(truth["class_ids"], np.int32)
+        handle = np.asarray(truth["handle_visibility"], np.int32)
+        gt_rts, gt_scales = [], []
+        for obj in visible:
+            diagonal = float(np.linalg.norm(obj.model.extents))
+            gt_rts.append(similarity_matrix(diagonal, obj.pose.rotation, obj.pose.translation))
+            gt_scales.append(obj.model.extents / diagonal)
         gts = {  # NOCS gts/real_test: the original (not re-centred) mug frame
             "gt_RTs": np.asarray(gt_rts, np.float64).reshape(n, 4, 4),
-            "gt_class_ids": np.asarray(class_ids, np.int32),
+            "gt_class_ids": class_ids,
             "gt_bboxes": truth["bboxes"].copy(),
             "gt_scales": np.asarray(gt_scales, np.float32).reshape(n, 3),
-            "gt_handle_visibility": np.asarray(handle, np.int32),
-            "obj_list": list(models),
+            "gt_handle_visibility": handle,
+            "obj_list": list(truth["model_list"]),
+            "image_path": rel,
+            "image_id": key.index,
         }
-        gt_for_detections = {  # DualPoseNet/SPD convention: the label poses and sizes
-            "gt_class_ids": np.asarray(class_ids, np.int32),
-            "gt_bboxes": truth["bboxes"].copy(),
-            "gt_RTs": np.asarray(poses, np.float32).reshape(n, 4, 4),
-            "gt_scales": np.asarray(size_nocs, np.float64).reshape(n, 3),
-            "gt_handle_visibility": np.asarray(handle, np.int32),
-        }
-        return truth, gts, gt_for_detections
-
-    def _shade(self, layout, view, result, rng, object_pixels, owner) -> np.ndarray:
-        """A Lambert-shaded colour image: instance colours, a wood-grain table, a graded wall.
-
-        Works on (H, W) planes, one colour channel at a time (numpy is slow on a trailing axis of 3).
-        ``object_pixels`` (flat indices of object pixels) and ``owner`` (their object) come from ``_assemble``.
-        """
-        intr = self.intr
-        shape = (intr.height, intr.width)
-        index = result.index
-        n = len(layout.objects)
-        hit = index >= 0
-        # float32, as the columns of pixel_directions hold them
-        dx, dy = (a.astype(np.float32) for a in pixel_axes(intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
-                                                             intr.height))
-        f32 = np.float32
-        rotation = view.rotation.astype(f32)
-        # Lambert with the (unit) normal turned towards the camera: |n.l| where n faces the viewer.
-        nx, ny, nz = (result.normal[..., k] for k in range(3))
-        light = (view.rotation @ np.array([0.35, 1.0, 0.45]) / np.linalg.norm([0.35, 1.0, 0.45])).astype(f32)
-        facing = nx * dx[None, :]
-        facing += ny * dy[:, None]
-        facing += nz
-        lambert = nx * light[0]
-        lambert += ny * light[1]
-        lambert += nz * light[2]
-        np.negative(lambert, out=lambert, where=facing > 0)
-        np.clip(lambert, 0.0, 1.0, out=lambert)
-        factor = lambert
-        factor *= f32(0.65)
-        factor += f32(0.35)
-        np.copyto(factor, np.linspace(0.85, 1.1, shape[0], dtype=f32)[:, None], where=~hit)
-        on_table = index == n
-        if on_table.any():  # wood grain in world coordinates, so it stays put across views
-            # world = (depth * d) @ R + eye, with d = (dx[u], dy[v], 1)
-            z = result.depth.astype(f32)
-            wx = (rotation[0, 0] * dx)[None, :] + (rotation[1, 0] * dy + rotation[2, 0])[:, None]
-            wx *= z
-            wx += f32(view.eye[0])
-            wz = (rotation[0, 2] * dx)[None, :] + (rotation[1, 2] * dy + rotation[2, 2])[:, None]
-            wz *= z
-            wz += f32(view.eye[2])
-            wz *= f32(11)
-            np.sin(wz, out=wz)
-            wz *= f32(4)
-            wx *= f32(160)
-            wx += wz
-            np.sin(wx, out=wx)
-            wx *= f32(0.07)
-            wx += f32(0.93)
-            np.multiply(factor, wx, out=factor, where=on_table)
-        palette = np.array(
-            [obj.model.color for obj in layout.objects] + [layout.table_color, layout.wall_color], np.float64
+        detections = simulate_detections(
+            [obj.pixels for obj in visible],
+            [to_nocs_class_id(obj.model.category) for obj in visible],
+            depth_mm,
+            distractor_masks,
+            rng,
+            self.options.detection(),
         )
-        palette = (palette * 255).astype(f32)
-        # Sensor grain: a random window of a per-process noise texture (drawing 0.9 M normals per
-        # frame would cost more than the ray casting).
-        texture = self._grain(shape)
-        oy, ox = int(rng.integers(0, 64)), int(rng.integers(0, 64))
-        image = np.empty((*shape, 3), np.uint8)
-        channel = np.empty(shape, f32)
-        for c in range(3):
-            np.copyto(channel, palette[n + 1, c])  # the wall
-            np.copyto(channel, palette[n, c], where=on_table)
-            channel.reshape(-1)[object_pixels] = palette[owner, c]
-            channel *= factor
-            channel += texture[c, oy : oy + shape[0], ox : ox + shape[1]]  # holds the +0.5 of rounding
-            np.clip(channel, 0.5, 255.5, out=channel)
-            image[..., c] = channel  # truncation: clip(x, 0, 1) * 255 rounded to nearest
-        return image
-
-    def _grain(self, shape) -> np.ndarray:
-        """(3, H + 64, W + 64) float32 noise planes in 8-bit units, plus 0.5 for rounding."""
-        if getattr(self, "_grain_texture", None) is None:
-            rng = np.random.default_rng([self.seed, 99])
-            noise = rng.standard_normal((shape[0] + 64, shape[1] + 64, 3), dtype=np.float32)
-            self._grain_texture = np.ascontiguousarray(noise.transpose(2, 0, 1)) * np.float32(0.012 * 255)
-            self._grain_texture += np.float32(0.5)
-        return self._grain_texture
+        detections.update(  # DualPoseNet/SPD convention: the label poses and sizes
+            gt_class_ids=class_ids.copy(),
+            gt_bboxes=truth["bboxes"].copy(),
+            gt_RTs=truth["poses"].copy(),
+            gt_scales=truth["size"].copy(),
+            gt_handle_visibility=handle.copy(),
+            image_path=rel,
+        )
+        return {"gts": gts, "detections": detections}
 
     def write_frame(self, split: str, index: int) -> str:
         """Render frame ``index`` of ``split`` and write its files; returns 'skipped' or 'written'."""
@@ -428,12 +338,32 @@ class FrameMaker:
         return "written"
 
 
+def _truth(visible: list[VisibleObject], test_split: bool) -> dict:
+    """Truth in the schema, units and frame of SPD's ``_label.pkl`` (mugs re-centred), plus ``sizes``,
+    the metric box extents of each model."""
+    rows = []
+    for obj in visible:
+        model = obj.model
+        diagonal = float(np.linalg.norm(model.extents))
+        scale, translation, unit_size = diagonal, obj.pose.translation.copy(), model.extents / diagonal
+        if model.category == MUG_ID:
+            shift, mug_scale = mug_recentring(model.vertices / diagonal)
+            scale, translation = recentre_mug_pose(diagonal, obj.pose.rotation, translation, shift, mug_scale)
+            unit_size = 2 * np.abs((model.vertices / diagonal + shift) * mug_scale).max(axis=0)
+        rows.append(TruthRow(to_nocs_class_id(model.category), obj.instance_id, model.name, mask_bbox(obj.pixels),
+                             scale, obj.pose.rotation, translation, obj.handle_visibility, size=unit_size))
+    truth = label_dict(rows, test_split)
+    truth["sizes"] = np.asarray([obj.model.extents for obj in visible], np.float32).reshape(len(rows), 3)
+    return truth
+
+
 _WORKER: FrameMaker | None = None
 
 
-def _init_worker(maker: FrameMaker) -> None:
+def _init_worker(maker: FrameMaker | None) -> None:
     global _WORKER
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if multiprocessing.parent_process() is not None:  # a pool worker, not the in-process run
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     _WORKER = maker
 
 
@@ -461,7 +391,8 @@ def _write_mug_handle(out_dir: Path, frames: int, fps: int) -> None:
         prefix, scene, frame = frame_prefix(out_dir, "train", index, fps)
         with open(f"{prefix}_truth.pkl", "rb") as f:
             truth = pickle.load(f)
-        vis = [int(v) for c, v in zip(truth["class_ids"], truth["handle_visibility"]) if c == MUG + 1]
+        vis = [int(v) for c, v in zip(truth["class_ids"], truth["handle_visibility"])
+               if from_nocs_class_id(c) == MUG_ID]
         table.setdefault(scene, []).append(float(vis[0]) if vis else 1.0)
     handle = {}
     for scene, values in sorted(table.items()):
@@ -545,27 +476,10 @@ def generate_dataset(
     tasks = [("train", i) for i in range(train_frames)] + [("test", i) for i in range(test_frames)]
     maker = FrameMaker(out_dir, seed, intr, opts, pools)
     status = {"written": 0, "skipped": 0}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), unit="frame", desc="synth")
-    if workers <= 1:
-        results = map(maker.write_frame, *zip(*tasks)) if tasks else []
-        for r in results:
-            status[r] += 1
-            if bar:
-                bar.update()
-    else:
-        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-        context = multiprocessing.get_context(method)
-        with context.Pool(workers, initializer=_init_worker, initargs=(maker,)) as pool:
-            for r in pool.imap_unordered(_work, tasks, chunksize=4):
-                status[r] += 1
-                if bar:
-                    bar.update()
-    if bar:
-        bar.close()
+    for result in parallel_map(_work, tasks, workers=workers, progress=progress, desc="synth", unit="frame",
+                               initializer=_init_worker, initargs=(maker,), chunksize=4):
+        status[result] += 1
+    _init_worker(None)  # the in-process run leaves no reference to the pools behind
     if train_frames:
         _write_mug_handle(out_dir, train_frames, opts.frames_per_scene)
     seconds = time.perf_counter() - start
