@@ -1,7 +1,6 @@
-"""PNG encoding of synth frames: hspose's own encoder against Pillow and OpenCV, interleaved.
+"""PNG encoding of synth frames: the numpy + zlib encoder, OpenCV (what synth uses) and Pillow, interleaved.
 
 Usage: .venv/bin/python benchmarks/bench_png.py [--frames 6] [--repeat 5]
-(OpenCV is measured when ``cv2`` imports: ``pip install opencv-python-headless``.)
 
 Renders ``--frames`` frames of ``hspose synth`` (640x480, 5 objects, half train, half test), then
 encodes each image kind (colour uint8 RGB, depth uint16 grey, mask, coord) with every encoder in
@@ -9,8 +8,9 @@ turn, round-robin, ``--repeat`` times, so that all encoders see the same machine
 encoder gets the zlib level ``hspose synth`` uses (``--level``, default the SynthOptions default)
 and, where the library exposes it, the same row filter and zlib strategy as hspose's style for
 that image (``writer.PNG_STYLES``); the libraries' own defaults are measured too. Prints the
-median ms per image and per frame (all four images), the ratio to hspose's encoder, the bytes
-written, and whether ``hspose.data.camera.read_png`` decodes every file to the original array.
+median ms per image and per frame (all four images), the ratio to the numpy + zlib encoder that
+synth used before, the bytes written, and whether Pillow (what ``hspose.data`` reads with)
+decodes every file to the original array.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import argparse
 import io
 import os
 import statistics
+import struct
 import time
 import zlib
 
@@ -26,6 +27,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 
+NATIVE = ("hspose (OpenCV)", "opencv(default)")
 STRATEGY_NAMES = {zlib.Z_HUFFMAN_ONLY: "HUFFMAN_ONLY", zlib.Z_DEFAULT_STRATEGY: "DEFAULT", zlib.Z_RLE: "RLE"}
 
 
@@ -40,6 +42,40 @@ def _frames(count: int) -> list[dict]:
     return [maker.render_frame(split, index // 2) for index, split in enumerate(splits[:count])]
 
 
+def _chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)))
+
+
+def numpy_zlib_png(array: np.ndarray, level: int, style: str) -> bytes:
+    """The encoder ``hspose synth`` used before OpenCV: numpy row filters, then zlib (kept as the baseline)."""
+    from hspose.synth.writer import PNG_STYLES
+
+    if array.ndim == 2:
+        height, width = array.shape
+        rows = array.astype(">u2").view(np.uint8).reshape(height, 2 * width)
+        bpp, header = 2, struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    else:
+        height, width = array.shape[:2]
+        rows = np.ascontiguousarray(array).reshape(height, 3 * width)
+        bpp, header = 3, struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    kind, strategy = PNG_STYLES[style]
+    kind = "none" if level == 0 else kind
+    filtered = np.empty((height, rows.shape[1] + 1), np.uint8)
+    filtered[:, 0] = {"none": 0, "sub": 1, "up": 2}[kind]
+    body = filtered[:, 1:]
+    if kind == "sub":
+        body[:, :bpp] = rows[:, :bpp]
+        np.subtract(rows[:, bpp:], rows[:, :-bpp], out=body[:, bpp:])
+    elif kind == "up":
+        body[:1] = rows[:1]
+        np.subtract(rows[1:], rows[:-1], out=body[1:])
+    else:
+        body[:] = rows
+    deflate = zlib.compressobj(level, zlib.DEFLATED, 15, 9, strategy)
+    data = deflate.compress(filtered) + deflate.flush()
+    return b"".join([b"\x89PNG\r\n\x1a\n", _chunk(b"IHDR", header), _chunk(b"IDAT", data), _chunk(b"IEND", b"")])
+
+
 def _encoders(level: int) -> dict:
     from PIL import Image
 
@@ -47,6 +83,9 @@ def _encoders(level: int) -> dict:
 
     def ours(array, style):
         return writer.png_bytes(array, level, style)
+
+    def before(array, style):
+        return numpy_zlib_png(array, level, style)
 
     def pillow_default(array, style):
         buffer = io.BytesIO()
@@ -59,37 +98,15 @@ def _encoders(level: int) -> dict:
         Image.fromarray(array).save(buffer, "PNG", compress_level=level, compress_type=writer.PNG_STYLES[style][1])
         return buffer.getvalue()
 
-    encoders = {"hspose": ours, "pillow(level,strategy)": pillow, "pillow(default)": pillow_default}
-    try:
-        import cv2
-    except ImportError:
-        return encoders
-    filters = {writer.FILTER_SUB: cv2.IMWRITE_PNG_FILTER_SUB, writer.FILTER_UP: cv2.IMWRITE_PNG_FILTER_UP}
-    strategies = {
-        zlib.Z_HUFFMAN_ONLY: cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
-        zlib.Z_DEFAULT_STRATEGY: cv2.IMWRITE_PNG_STRATEGY_DEFAULT,
-        zlib.Z_RLE: cv2.IMWRITE_PNG_STRATEGY_RLE,
-    }
-
-    def bgr(array):
-        return cv2.cvtColor(array, cv2.COLOR_RGB2BGR) if array.ndim == 3 else array
-
-    def opencv(array, style):
-        kind, strategy = writer.PNG_STYLES[style]
-        params = [cv2.IMWRITE_PNG_COMPRESSION, level, cv2.IMWRITE_PNG_STRATEGY, strategies[strategy],
-                  cv2.IMWRITE_PNG_FILTER, filters[kind]]
-        ok, data = cv2.imencode(".png", bgr(array), params)
-        assert ok
-        return data.tobytes()
-
     def opencv_default(array, style):
-        ok, data = cv2.imencode(".png", bgr(array))
+        import cv2
+
+        ok, data = cv2.imencode(".png", array[:, :, ::-1] if array.ndim == 3 else array)
         assert ok
         return data.tobytes()
 
-    encoders["opencv(level,filter,strategy)"] = opencv
-    encoders["opencv(default)"] = opencv_default
-    return encoders
+    return {"numpy+zlib (before)": before, "hspose (OpenCV)": ours, "pillow(level,strategy)": pillow,
+            "pillow(default)": pillow_default, "opencv(default)": opencv_default}
 
 
 def main() -> None:
@@ -110,13 +127,18 @@ def main() -> None:
     for repeat in range(args.repeat):
         for data in frames:
             for kind, style in _IMAGE_STYLES.items():
-                array = data[kind]
+                # The numpy encoder and Pillow get the plain RGB arrays the old synth made; OpenCV
+                # gets synth's arrays as they are now (RGB views of BGR memory, writer.rgb_image).
+                native = data[kind]
+                plain = np.ascontiguousarray(native)
+                array = native
                 order = list(encoders.items())
                 if repeat % 2:
                     order.reverse()  # neither end of the round gets a warmer cache every time
                 for name, encode in order:
+                    given = native if name in NATIVE else plain
                     start = time.perf_counter()
-                    png = encode(array, style)
+                    png = encode(given, style)
                     times[(name, kind)].append(time.perf_counter() - start)
                     if repeat == 0:
                         sizes[(name, kind)] += len(png)
@@ -129,10 +151,10 @@ def main() -> None:
     def per_frame(name):
         return sum(statistics.median(times[(name, kind)]) for kind in _IMAGE_STYLES)
 
-    base = per_frame("hspose")
+    base = per_frame("numpy+zlib (before)")
     print(f"{len(frames)} frames 640x480, zlib level {args.level}, {args.repeat} interleaved rounds; median ms")
     header = "".join(f"{kind:>9}" for kind in _IMAGE_STYLES)
-    print(f"{'encoder':<30}{header}{'frame':>9}{'vs hspose':>10}{'KiB/frame':>10}  reads back identical")
+    print(f"{'encoder':<30}{header}{'frame':>9}{'vs before':>10}{'KiB/frame':>10}  reads back identical")
     for name in encoders:
         cells = "".join(f"{1000 * statistics.median(times[(name, kind)]):>9.2f}" for kind in _IMAGE_STYLES)
         kib = sum(sizes[(name, kind)] for kind in _IMAGE_STYLES) / len(frames) / 1024

@@ -1,6 +1,8 @@
-"""The numpy/zlib PNG writer, the OBJ text and the morphology used for simulated detections."""
+"""The PNG writer, the OBJ text and the morphology used for simulated detections."""
 
 import io
+import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -8,7 +10,7 @@ from PIL import Image
 from scipy import ndimage
 
 from hspose.synth.detections import _dilate, _erode
-from hspose.synth.writer import PNG_STYLES, encode_mask, obj_text, png_bytes
+from hspose.synth.writer import PNG_STYLES, encode_mask, obj_text, png_bytes, rgb_image
 
 
 def _images(rng):
@@ -31,6 +33,38 @@ def test_png_round_trips_through_pillow(style, level):
         back = np.asarray(image)
         assert back.dtype == array.dtype and np.array_equal(back, array)
         assert png_bytes(array, level, style) == data  # deterministic
+
+
+def _row_filters(data: bytes, row_bytes: int) -> set:
+    """The filter type byte of every row of a PNG (the byte before each row of the inflated IDAT)."""
+    idat, at = b"", 8
+    while at < len(data):
+        length, tag = struct.unpack(">I4s", data[at : at + 8])
+        if tag == b"IDAT":
+            idat += data[at + 8 : at + 8 + length]
+        at += 12 + length
+    raw = zlib.decompress(idat)
+    return {raw[i] for i in range(0, len(raw), row_bytes + 1)}
+
+
+@pytest.mark.parametrize("style", sorted(PNG_STYLES))
+def test_png_rows_use_the_style_filter_and_level_0_stores_them(style):
+    depth, color, _ = _images(np.random.default_rng(3))
+    expected = {"none": 0, "sub": 1, "up": 2}[PNG_STYLES[style][0]]
+    for array, row_bytes in ((depth, 2 * 53), (color, 3 * 53)):
+        assert _row_filters(png_bytes(array, 1, style), row_bytes) == {expected}
+        assert _row_filters(png_bytes(array, 0, style), row_bytes) == {0}
+        assert len(png_bytes(array, 0, style)) > array.nbytes  # stored, not deflated
+
+
+def test_rgb_image_views_encode_like_plain_arrays():
+    color = np.random.default_rng(4).integers(0, 256, size=(9, 7, 3), dtype=np.uint8)
+    view = rgb_image(color.shape[:2])
+    view[...] = color
+    assert not view.flags.c_contiguous and view[:, :, ::-1].flags.c_contiguous  # BGR memory
+    assert png_bytes(view, 1, "photo") == png_bytes(color, 1, "photo")
+    back = np.asarray(Image.open(io.BytesIO(png_bytes(view, 1, "photo"))))
+    assert np.array_equal(back, color)
 
 
 def test_png_rejects_what_it_cannot_write():

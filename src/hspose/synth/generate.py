@@ -232,7 +232,7 @@ class FrameMaker:
         bounds = np.searchsorted(owner, np.arange(n + 1))
         instance_map = np.full(shape[0] * shape[1], 255, np.uint8)
         instance_map[object_pixels] = owner + 1
-        coord = np.zeros((shape[0] * shape[1], 3), np.uint8)
+        coord = writer.rgb_image((shape[0] * shape[1],), fill=0)
         depth_flat, depth_mm_flat = result.depth.reshape(-1), rendered.depth_mm.reshape(-1)
         visible, distractor_masks, meta_lines = [], [], []
         for i, obj in enumerate(layout.objects):

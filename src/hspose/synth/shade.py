@@ -10,6 +10,7 @@ import numpy as np
 
 from .render import RenderResult, pixel_axes
 from .scene import CameraView, Intrinsics, SceneLayout
+from .writer import rgb_image
 
 __all__ = ["shade", "grain_texture", "GRAIN_MARGIN"]
 
@@ -93,7 +94,7 @@ def shade(layout: SceneLayout, view: CameraView, result: RenderResult, intr: Int
     )
     palette = (palette * 255).astype(np.float32)
     oy, ox = int(rng.integers(0, GRAIN_MARGIN)), int(rng.integers(0, GRAIN_MARGIN))
-    image = np.empty((*shape, 3), np.uint8)
+    image = rgb_image(shape)
     channel = np.empty(shape, np.float32)
     for c in range(3):
         np.copyto(channel, palette[n + 1, c])  # the wall

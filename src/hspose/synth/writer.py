@@ -1,4 +1,4 @@
-"""Atomic, deterministic writers for the NOCS on-disk encodings (docs/synthetic-data.md).
+"""Atomic, deterministic writers for the NOCS on-disk encodings (docs/synthetic-data.md); PNGs by OpenCV.
 
 Every file is written to a temporary name in its folder and renamed into place, so a killed run
 never leaves a half-written file under a final name.
@@ -6,9 +6,9 @@ never leaves a half-written file under a final name.
 
 from __future__ import annotations
 
+import functools
 import json
 import pickle
-import struct
 import zlib
 from pathlib import Path
 
@@ -20,6 +20,7 @@ __all__ = [
     "atomic_write_bytes",
     "PNG_STYLES",
     "png_bytes",
+    "rgb_image",
     "write_png",
     "write_pickle",
     "write_json",
@@ -30,61 +31,66 @@ __all__ = [
 ]
 
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# PNG row filters (the byte before every row), applied here with numpy.
-FILTER_NONE, FILTER_SUB, FILTER_UP = 0, 1, 2
-# Sensor grain and depth noise leave little for LZ77 matches to find: after a Sub filter, Huffman
-# coding alone is as small and several times faster. Label-like images (mask, coord) are runs.
+# Row filter and zlib strategy per kind of image. Sensor grain and depth noise leave little for LZ77
+# matches to find: after a Sub filter, Huffman coding alone is as small and several times faster.
+# Label-like images (mask, coord) are runs.
 PNG_STYLES = {
-    "photo": (FILTER_SUB, zlib.Z_HUFFMAN_ONLY),
-    "labels": (FILTER_UP, zlib.Z_DEFAULT_STRATEGY),
-    "runs": (FILTER_UP, zlib.Z_RLE),
+    "photo": ("sub", zlib.Z_HUFFMAN_ONLY),
+    "labels": ("up", zlib.Z_DEFAULT_STRATEGY),
+    "runs": ("up", zlib.Z_RLE),
 }
 
 
-def _png_chunk(tag: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)))
+@functools.cache
+def _opencv_png_options() -> tuple:
+    import cv2
+
+    filters = {"none": cv2.IMWRITE_PNG_FILTER_NONE, "sub": cv2.IMWRITE_PNG_FILTER_SUB,
+               "up": cv2.IMWRITE_PNG_FILTER_UP}
+    strategies = {zlib.Z_HUFFMAN_ONLY: cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+                  zlib.Z_DEFAULT_STRATEGY: cv2.IMWRITE_PNG_STRATEGY_DEFAULT, zlib.Z_RLE: cv2.IMWRITE_PNG_STRATEGY_RLE}
+    return cv2, filters, strategies
+
+
+def rgb_image(shape: tuple[int, ...], fill: int | None = None) -> np.ndarray:
+    """A ``(*shape, 3)`` uint8 RGB array stored in OpenCV's BGR order (a channel-reversed view).
+
+    OpenCV encodes BGR; an image built in such an array reaches it without a copy
+    (:func:`png_bytes` reverses the view back). A plain RGB array works too, after a 1-3 ms copy.
+    """
+    buffer = np.empty((*shape, 3), np.uint8) if fill is None else np.full((*shape, 3), fill, np.uint8)
+    return buffer[..., ::-1]
 
 
 def png_bytes(array: np.ndarray, compress_level: int = 3, style: str = "labels") -> bytes:
-    """PNG of an (H, W) uint16 (16-bit grey) or (H, W, 3) uint8 (RGB) array; no timestamps.
+    """PNG of an (H, W) uint16 (16-bit grey) or (H, W, 3) uint8 (RGB) array, encoded by OpenCV.
 
     ``compress_level`` is the zlib level (0 = stored); ``style`` picks the row filter and zlib
-    strategy (:data:`PNG_STYLES`). The bytes depend only on the arguments.
+    strategy (:data:`PNG_STYLES`). The bytes depend only on the arguments (and the OpenCV build).
+    OpenCV rather than Pillow, or the numpy + zlib encoder hspose had before: on the same synth
+    frames (640x480, level 1, the same filter and strategy), OpenCV took 0.96x the time of that
+    encoder and Pillow 2.69x (``benchmarks/bench_png.py``, 7 interleaved rounds on the shared
+    2-core machine; Pillow cannot choose the row filter), and all three decode to the same arrays.
     """
     if array.dtype == np.uint16 and array.ndim == 2:
-        height, width = array.shape
-        rows = array.astype(">u2").view(np.uint8).reshape(height, 2 * width)
-        bpp, header = 2, struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+        image = array
     elif array.dtype == np.uint8 and array.ndim == 3 and array.shape[2] == 3:
-        height, width = array.shape[:2]
-        rows = np.ascontiguousarray(array).reshape(height, 3 * width)
-        bpp, header = 3, struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+        image = np.ascontiguousarray(array[:, :, ::-1])  # no copy for an rgb_image()
     else:
         raise ValueError(f"png_bytes takes (H,W) uint16 or (H,W,3) uint8, got {array.shape} {array.dtype}")
     if style not in PNG_STYLES:
         raise ValueError(f"png style must be one of {sorted(PNG_STYLES)}, got {style!r}")
     if not 0 <= compress_level <= 9:
         raise ValueError(f"compress_level must be in 0..9, got {compress_level}")
+    cv2, filters, strategies = _opencv_png_options()
     kind, strategy = PNG_STYLES[style]
-    if compress_level == 0:
-        kind = FILTER_NONE
-    filtered = np.empty((height, rows.shape[1] + 1), np.uint8)
-    filtered[:, 0] = kind
-    body = filtered[:, 1:]
-    if kind == FILTER_SUB:
-        body[:, :bpp] = rows[:, :bpp]
-        np.subtract(rows[:, bpp:], rows[:, :-bpp], out=body[:, bpp:])
-    elif kind == FILTER_UP:
-        body[:1] = rows[:1]
-        np.subtract(rows[1:], rows[:-1], out=body[1:])
-    else:
-        body[:] = rows
-    deflate = zlib.compressobj(compress_level, zlib.DEFLATED, 15, 9, strategy)
-    data = deflate.compress(filtered) + deflate.flush()
-    return b"".join(
-        [PNG_SIGNATURE, _png_chunk(b"IHDR", header), _png_chunk(b"IDAT", data), _png_chunk(b"IEND", b"")]
-    )
+    # The level first: OpenCV resets the strategy when it reads the level.
+    params = [cv2.IMWRITE_PNG_COMPRESSION, compress_level, cv2.IMWRITE_PNG_STRATEGY, strategies[strategy],
+              cv2.IMWRITE_PNG_FILTER, filters["none" if compress_level == 0 else kind]]
+    ok, data = cv2.imencode(".png", image, params)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {array.shape} {array.dtype} PNG")
+    return data.tobytes()
 
 
 def write_png(path: Path, array: np.ndarray, compress_level: int = 3, style: str = "labels") -> None:
@@ -131,7 +137,7 @@ def encode_mask(instance_map: np.ndarray) -> np.ndarray:
 
     NOCS loaders read the mask as 3 channels and take channel 2; a grey reader gets the same id.
     """
-    out = np.empty((*instance_map.shape, 3), np.uint8)
+    out = rgb_image(instance_map.shape)
     for c in range(3):
         out[..., c] = instance_map
     return out
