@@ -32,6 +32,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
 
+    from hspose.categories import MUG_ID, from_nocs_class_id
     from hspose.data.camera import load_depth
     from hspose.data.datasets import MixedSourceSampler, PoseDataset
     from hspose.data.nocs import read_detections, read_label, read_list
@@ -80,7 +81,7 @@ def main() -> None:
                 rot.append(np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1))))
                 trans.append(1000 * np.linalg.norm(label["translations"][j] - truth["translations"][i]))
                 scale.append(100 * abs(label["scales"][j] / truth["scales"][i] - 1))
-                if truth["class_ids"][i] == 6:
+                if from_nocs_class_id(truth["class_ids"][i]) == MUG_ID:
                     handle.append(int(label["handle_visibility"][j]) == int(truth["handle_visibility"][i]))
     print(
         f"labels vs truth over {len(rot)} instances: rotation max {max(rot):.3f} deg, translation max "

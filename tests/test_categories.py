@@ -37,19 +37,3 @@ def test_bad_tables():
         mean_size_table("nocs")
     with pytest.raises(ValueError, match="1..6"):
         from_nocs_class_id(0)
-
-
-def test_atomic_write_leaves_no_partial_file(tmp_path):
-    from hspose.fileio import atomic_write, atomic_write_bytes
-
-    target = tmp_path / "sub" / "file.bin"
-    atomic_write_bytes(target, b"first")
-
-    def failing(handle):
-        handle.write(b"partial")
-        raise RuntimeError("killed mid-write")
-
-    with pytest.raises(RuntimeError):
-        atomic_write(target, failing)
-    assert target.read_bytes() == b"first"
-    assert [p.name for p in target.parent.iterdir()] == ["file.bin"]

@@ -16,6 +16,7 @@ __all__ = [
     "CATEGORIES",
     "CATEGORY_NAMES",
     "NUM_CATEGORIES",
+    "MUG_ID",
     "category_id",
     "mean_size_table",
     "symmetry_table",
@@ -64,7 +65,7 @@ CATEGORIES: tuple[Category, ...] = (
 )
 CATEGORY_NAMES: tuple[str, ...] = tuple(c.name for c in CATEGORIES)
 NUM_CATEGORIES = len(CATEGORIES)
-MUG_ID = 5
+MUG_ID = CATEGORY_NAMES.index("mug")  # the one category with a handle (symmetry_flags, re-centring)
 
 # Categories scored by the y axis alone at test time (the NOCS metric, and R assembly).
 SYMMETRIC_AT_TEST: tuple[int, ...] = tuple(c.id for c in CATEGORIES if c.symmetry.rotational_y)

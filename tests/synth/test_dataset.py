@@ -280,3 +280,14 @@ def test_bad_arguments_are_rejected(tmp_path):
         generate_dataset(tmp_path, 1, 0, seed=0, intrinsics="kinect")
     with pytest.raises(ValueError, match="min_objects"):
         generate_dataset(tmp_path, 1, 0, seed=0, min_objects=5, max_objects=2)
+
+
+def test_montage_is_written_atomically_with_one_row_per_frame(exact, tmp_path):
+    from hspose.fileio import file_mode
+    from hspose.synth.montage import make_montage
+
+    root, _ = exact
+    out = make_montage(_frames(root)[:2], tmp_path / "sub" / "montage.png", tile_width=40)
+    image = np.asarray(Image.open(out))
+    assert image.shape == (2 * 30, 4 * 40, 3)  # 160x120 frames → 40x30 tiles
+    assert (out.stat().st_mode & 0o777) == file_mode() and [p.name for p in out.parent.iterdir()] == ["montage.png"]

@@ -18,6 +18,7 @@ import math
 import torch
 from torch import Tensor
 
+from hspose.categories import MUG_ID, category_id
 from hspose.structures import PoseSample
 
 __all__ = [
@@ -30,7 +31,7 @@ __all__ = [
     "CAGE_CATEGORIES",
 ]
 
-CAGE_CATEGORIES = (1, 5)  # bowl, mug (0-based)
+CAGE_CATEGORIES = (category_id("bowl"), MUG_ID)
 
 
 def _uniform(shape, low, high, generator, like: Tensor) -> Tensor:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hspose.categories import CATEGORY_NAMES, NUM_CATEGORIES
+from hspose.categories import CATEGORY_NAMES, MUG_ID, NUM_CATEGORIES
 from hspose.evaluation.boxes import box_iou, nocs_iou
 from hspose.evaluation.results import validate_frame
 
@@ -51,7 +51,7 @@ NO_LIMIT_SHIFT_CM = 100.0
 
 # bottle, bowl, can (0-based): scored by the y axis alone; a mug only with its handle hidden.
 _Y_SYMMETRIC = (0, 1, 3)
-_MUG = 5
+_MUG = MUG_ID
 
 # name → (kind, degree, shift cm); None means "no limit" (the 360° / 100 cm sentinel).
 SUMMARY_KEYS: dict[str, tuple] = {

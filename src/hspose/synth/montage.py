@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from hspose.fileio import atomic_write
+
 __all__ = ["make_montage"]
 
 
@@ -46,7 +48,5 @@ def make_montage(frame_prefixes: list[str | Path], out_png: str | Path, tile_wid
         tiles = [np.asarray(Image.fromarray(t).resize((tile_width, h), Image.BILINEAR)) for t in tiles]
         rows.append(np.concatenate(tiles, axis=1))
     picture = np.concatenate(rows, axis=0)
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(picture).save(out_png, optimize=True)
-    return out_png
+    return atomic_write(out_png, lambda handle: Image.fromarray(picture).save(handle, "PNG", optimize=True),
+                        fsync=False)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hspose.categories import CATEGORY_NAMES
+from hspose.categories import CATEGORY_NAMES, MUG_ID
 from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 
 from .meshes import InstanceModel
@@ -26,9 +26,6 @@ __all__ = [
     "look_at",
     "INTRINSICS",
 ]
-
-MUG = CATEGORY_NAMES.index("mug")
-
 
 INTRINSICS = {"real": REAL275, "camera": CAMERA25}
 
@@ -109,9 +106,9 @@ def sample_layout(
     order = rng.permutation(len(pool))
     chosen, mugs = [], 0
     for i in order:
-        if pool[i].category == MUG and one_mug and mugs:
+        if pool[i].category == MUG_ID and one_mug and mugs:
             continue
-        mugs += pool[i].category == MUG
+        mugs += pool[i].category == MUG_ID
         chosen.append(pool[i])
         if len(chosen) == count:
             break
