@@ -112,7 +112,8 @@ def _encoders(level: int) -> dict:
 def main() -> None:
     from PIL import Image
 
-    from hspose.synth.generate import _IMAGE_STYLES, SynthOptions
+    from hspose.synth.frame import IMAGE_STYLES as _IMAGE_STYLES
+    from hspose.synth.options import SynthOptions
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=6)

@@ -291,3 +291,9 @@ def test_montage_is_written_atomically_with_one_row_per_frame(exact, tmp_path):
     image = np.asarray(Image.open(out))
     assert image.shape == (2 * 30, 4 * 40, 3)  # 160x120 frames → 40x30 tiles
     assert (out.stat().st_mode & 0o777) == file_mode() and [p.name for p in out.parent.iterdir()] == ["montage.png"]
+
+
+def test_a_corrupt_manifest_is_refused_by_name(tmp_path):
+    (tmp_path / "manifest.json").write_text('{"seed": 1,')
+    with pytest.raises(ValueError, match="manifest.json: corrupt manifest"):
+        generate_dataset(tmp_path, 1, 0, seed=0, workers=1, **SMALL)
