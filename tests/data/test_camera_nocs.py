@@ -127,3 +127,38 @@ def test_mug_handle_lookup(tmp_path):
     assert nocs.mug_handle_lookup(loaded, "scene_1", "0001") == 1
     assert nocs.mug_handle_lookup(loaded, "scene_1", "0000") == 0
     assert nocs.mug_handle_lookup(loaded, "scene_2", "0000") is None
+
+
+@pytest.mark.parametrize(
+    "reader, what",
+    [(nocs.read_model_points, "model-point pickle"), (nocs.read_mug_meta, "mug meta pickle"),
+     (nocs.read_mug_handle, "mug handle pickle")],
+)
+def test_table_pickles_must_hold_a_dict(tmp_path, reader, what):
+    path = tmp_path / "table.pkl"
+    path.write_bytes(pickle.dumps([1, 2, 3]))
+    with pytest.raises(ValueError, match=f"table.pkl: {what} must hold a dict, got list"):
+        reader(path)
+
+
+def test_write_label_round_trips_through_read_label(tmp_path):
+    rotation = np.eye(3)[[1, 0, 2]] * [1, 1, -1]
+    rows = [nocs.TruthRow(6, 2, "mug_a_norm", np.array([1, 2, 30, 40]), 0.21, rotation, np.array([0.1, 0.0, 0.7]),
+                          0, 300, np.array([0.6, 0.5, 0.6])),
+            nocs.TruthRow(1, 5, "bottle_a_norm", np.array([5, 6, 50, 60]), 0.3, np.eye(3), np.zeros(3), 1, 80,
+                          np.array([0.3, 0.9, 0.3]))]
+    for test_split in (False, True):
+        path = tmp_path / f"{test_split}_label.pkl"
+        nocs.write_label(path, rows, test_split)
+        label = nocs.read_label(path)
+        assert set(nocs.LABEL_KEYS) <= set(label)
+        assert label["class_ids"].tolist() == [6, 1] and label["instance_ids"].tolist() == [2, 5]
+        assert label["model_list"] == ["mug_a_norm", "bottle_a_norm"]
+        np.testing.assert_array_equal(label["bboxes"], [[1, 2, 30, 40], [5, 6, 50, 60]])
+        np.testing.assert_allclose(label["rotations"][0], rotation)
+        assert label["handle_visibility"].tolist() == [0, 1] and label["depth_pixels"].tolist() == [300, 80]
+        assert ("poses" in label) == ("size" in label) == test_split
+    np.testing.assert_allclose(label["poses"][0][:3, :3], 0.21 * rotation, atol=1e-7)
+    np.testing.assert_allclose(label["poses"][0][:3, 3], [0.1, 0.0, 0.7], atol=1e-7)
+    with pytest.raises(ValueError, match="size"):
+        nocs.write_label(tmp_path / "x_label.pkl", [rows[0]._replace(size=None)], True)

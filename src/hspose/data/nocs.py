@@ -133,8 +133,10 @@ def read_meta(path) -> list[MetaEntry]:
     return entries
 
 
-def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = ()):
-    """Unpickle (Python 2 pickles too); names the file when it is missing, truncated or corrupt."""
+def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = (), mapping: bool = False):
+    """Unpickle (Python 2 pickles too); names the file when it is missing, truncated or corrupt.
+
+    ``mapping`` (implied by ``required`` keys): the content must be a dict."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
@@ -155,9 +157,9 @@ def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = ()):
         UnicodeDecodeError,
     ) as error:
         raise ValueError(f"{path}: corrupt {what} ({type(error).__name__}: {error})") from None
+    if (required or mapping) and not isinstance(data, dict):
+        raise ValueError(f"{path}: {what} must hold a dict, got {type(data).__name__}")
     if required:
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: {what} must hold a dict, got {type(data).__name__}")
         missing = [k for k in required if k not in data]
         if missing:
             raise ValueError(f"{path}: {what} lacks key(s) {', '.join(missing)}")
@@ -200,9 +202,7 @@ def read_label(path) -> dict:
 
 def read_model_points(path) -> dict[str, np.ndarray]:
     """``obj_models/*.pkl``: model name → (M, 3) NOCS-unit points."""
-    data = read_pickle(path, "model-point pickle")
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: model-point pickle must hold a dict, got {type(data).__name__}")
+    data = read_pickle(path, "model-point pickle", mapping=True)
     out = {}
     for name, points in data.items():
         points = np.asarray(points)
@@ -214,9 +214,7 @@ def read_model_points(path) -> dict[str, np.ndarray]:
 
 def read_mug_meta(path) -> dict[str, tuple[np.ndarray, float]]:
     """``mug_meta.pkl``: mug name → (shift (3,), scale)."""
-    data = read_pickle(path, "mug meta pickle")
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: mug meta must hold a dict")
+    data = read_pickle(path, "mug meta pickle", mapping=True)
     out = {}
     for name, value in data.items():
         try:
@@ -316,9 +314,7 @@ def write_list(path, lines) -> None:
 
 def read_mug_handle(path) -> dict[str, np.ndarray]:
     """GPV-Pose's hand-labelled ``Real/train/mug_handle.pkl``: ``scene_k_res`` → (frames,) 0/1."""
-    data = read_pickle(path, "mug handle pickle")
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: mug handle pickle must hold a dict")
+    data = read_pickle(path, "mug handle pickle", mapping=True)
     out = {}
     for key, value in data.items():
         if str(key).endswith("_res"):
