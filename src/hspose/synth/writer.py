@@ -7,17 +7,15 @@ never leaves a half-written file under a final name.
 from __future__ import annotations
 
 import functools
-import json
 import pickle
 import zlib
 from pathlib import Path
 
 import numpy as np
 
-from hspose.fileio import atomic_write_bytes
+from hspose.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 __all__ = [
-    "atomic_write_bytes",
     "PNG_STYLES",
     "png_bytes",
     "rgb_image",
@@ -102,11 +100,11 @@ def write_pickle(path: Path, obj) -> None:
 
 
 def write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), fsync=False)
+    atomic_write_json(path, obj, fsync=False, indent=2, sort_keys=True)
 
 
 def write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode(), fsync=False)
+    atomic_write_text(path, text, fsync=False)
 
 
 def obj_text(vertices: np.ndarray, faces: np.ndarray) -> str:
