@@ -26,8 +26,9 @@ from hspose.categories import mean_size_table, symmetry_flags
 from hspose.data.camera import Intrinsics, backproject, intrinsics_for, load_depth
 from hspose.data.eval_frames import EvalDataset, EvalFrame
 from hspose.data.index import HANDLE_MODES, InstanceIndex, load_index
-from hspose.data.layout import (
+from hspose.data.layout import (  # noqa: F401  (INDEX_CACHE_DIR: re-exported where it always was)
     CAMERA_DEPTHS,
+    INDEX_CACHE_DIR,
     LIST_FILES,
     MASK,
     MODEL_PICKLES,
