@@ -26,7 +26,7 @@ from hspose.categories import mean_size_table, symmetry_flags
 from hspose.data.camera import Intrinsics, backproject, intrinsics_for, load_depth
 from hspose.data.eval_frames import EvalDataset, EvalFrame
 from hspose.data.index import HANDLE_MODES, InstanceIndex, load_index
-from hspose.data.layout import (  # noqa: F401  (INDEX_CACHE_DIR: re-exported where it always was)
+from hspose.data.layout import (
     CAMERA_DEPTHS,
     INDEX_CACHE_DIR,
     LIST_FILES,
@@ -56,6 +56,7 @@ __all__ = [
     "MODEL_PICKLES",
     "LIST_FILES",
     "CAMERA_DEPTHS",
+    "INDEX_CACHE_DIR",
     "depth_image_path",
 ]
 
