@@ -162,7 +162,7 @@ def test_rerun_rechecks_done_frames_and_redoes_broken_or_restored_ones(raw_tree,
     label = root / "CAMERA" / "train" / "00000" / "0000_label.pkl"
     label.write_bytes(label.read_bytes()[:40])  # truncated
     with caplog.at_level("WARNING", logger="hspose"):
-        manifest = prepare(root, progress=False)
+        manifest = prepare(root, progress=False, workers=2)  # the re-checks run in the pool too
     redone = {r["frame"]: r["reason"] for r in manifest["frames_redone"]}
     assert set(redone) == {"Real/train/scene_1/0000", "Real/test/scene_1/0000", "CAMERA/train/00000/0000"}
     assert "0000_depth.png missing" in redone["Real/train/scene_1/0000"]

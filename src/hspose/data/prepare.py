@@ -190,7 +190,7 @@ def prepare(
     path = journal_path(root, shard)
     path.parent.mkdir(exist_ok=True)
     done = {} if redo else read_journal(path)
-    todo, redone = frames_to_do(root, tasks, done)
+    todo, redone = frames_to_do(root, tasks, done, workers)
     log.info(
         "prepare: %d frames in shard %d/%d, %d already done", len(tasks), index, count, len(tasks) - len(todo)
     )

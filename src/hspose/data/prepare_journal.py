@@ -15,6 +15,7 @@ from pathlib import Path
 
 from hspose.data.layout import PREPARE_STATE_DIR, label_path
 from hspose.data.nocs import read_label
+from hspose.fileio import parallel_map
 
 __all__ = ["journal_path", "read_journal", "stamps", "stale_reason", "frames_to_do"]
 
@@ -75,19 +76,25 @@ def stale_reason(root: Path, record: dict) -> str | None:
     return None
 
 
-def frames_to_do(root: Path, tasks: list, done: dict) -> tuple[list, list]:
+def _check(task) -> tuple:
+    root, key, record = task
+    return key, stale_reason(root, record)
+
+
+def frames_to_do(root: Path, tasks: list, done: dict, workers: int = 1) -> tuple[list, list]:
     """Tasks without a journal record or whose record is stale, and ``{"frame", "reason"}`` of each
-    stale one (also logged, named)."""
+    stale one (also logged, named). The re-checks run on ``workers`` processes (about 0.2 ms a frame)."""
+    checks = [(root, (source, rel), done[(source, rel)]) for source, _, rel in tasks if (source, rel) in done]
+    stale = dict(parallel_map(_check, checks, workers=workers))
     todo, redone = [], []
     for task in tasks:
-        source, _, rel = task
-        record = done.get((source, rel))
-        reason = "not yet prepared" if record is None else stale_reason(root, record)
+        key = (task[0], task[2])
+        reason = "not yet prepared" if key not in done else stale[key]
         if reason is None:
             continue
-        if record is not None:
-            log.warning("prepare: redoing %s/%s: %s", source, rel, reason)
-            redone.append({"frame": f"{source}/{rel}", "reason": reason})
-            done.pop((source, rel))
+        if key in done:
+            log.warning("prepare: redoing %s/%s: %s", *key, reason)
+            redone.append({"frame": f"{key[0]}/{key[1]}", "reason": reason})
+            done.pop(key)
         todo.append(task)
     return todo, redone
