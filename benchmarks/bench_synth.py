@@ -1,7 +1,7 @@
 """Frames per second of `hspose synth` for 640x480 frames with 5 objects (2 workers by default).
 
 Usage: .venv/bin/python benchmarks/bench_synth.py [--frames 80] [--workers 2] [--repeat 1]
-Prints the rate of the frame phase (instance pools are built once, before timing), the rate of
+Prints the rate of the frame phase (instance pools and imports are made once, before timing), the rate of
 one in-process worker for comparison, the CPU time spent per frame (all processes; unlike the
 rate it hardly depends on what else the machine runs), the load average before and after, and the
 peak resident memory of the processes.
@@ -39,7 +39,8 @@ def main() -> None:
     root = tempfile.mkdtemp(prefix="bench_synth_")
     load_before = os.getloadavg()
     try:
-        generate_dataset(os.path.join(root, "warm"), 0, 0, seed=0, workers=1, **options)  # pools, once
+        # One frame before timing: pools, lazy imports (the PNG encoder) and per-process caches, once.
+        generate_dataset(os.path.join(root, "warm"), 1, 0, seed=0, workers=1, **options)
         rows = []
         for run in range(args.repeat):
             for workers in (args.workers, 1):
