@@ -146,13 +146,7 @@ class FrameMaker:
         shape = (intr.height, intr.width)
         layout, result = rendered.layout, rendered.result
         n = len(layout.objects)
-        # The pixels of every object, grouped by object (ascending pixel order within each).
-        label = result.index.reshape(-1)
-        object_pixels = np.flatnonzero((label >= 0) & (label < n))
-        owner = label[object_pixels]
-        order = np.argsort(owner, kind="stable")
-        object_pixels, owner = object_pixels[order], owner[order]
-        bounds = np.searchsorted(owner, np.arange(n + 1))
+        object_pixels, owner, bounds = _object_pixels(result.index, n)
         instance_map = np.full(shape[0] * shape[1], 255, np.uint8)
         instance_map[object_pixels] = owner + 1
         coord = writer.rgb_image((shape[0] * shape[1],), fill=0)
@@ -259,6 +253,17 @@ class FrameMaker:
             )
         writer.write_pickle(truth_path, data["truth"])  # last: marks the frame finished
         return "written"
+
+
+def _object_pixels(index: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The flat indices of every object pixel grouped by object (ascending within each), their object,
+    and the bounds: object i owns ``pixels[bounds[i]:bounds[i + 1]]``. Meshes >= n (the table) are left out."""
+    label = index.reshape(-1)
+    pixels = np.flatnonzero((label >= 0) & (label < n))
+    owner = label[pixels]
+    order = np.argsort(owner, kind="stable")
+    pixels, owner = pixels[order], owner[order]
+    return pixels, owner, np.searchsorted(owner, np.arange(n + 1))
 
 
 def _truth(visible: list[VisibleObject], test_split: bool) -> dict:
