@@ -122,8 +122,10 @@ def default_tolerance(config) -> float:
 
 def build_onnx(model, num_points: int = NUM_POINTS, seed: int = 0) -> bytes:
     """Trace ``model`` (an eval-mode HSPose on CPU) into a serialised ONNX model (unchecked)."""
-    import onnx
+    from hspose.extras import require
 
+    onnx = require("onnx", "export", "hspose export")
+    require("onnxscript", "export", "hspose export")  # torch.onnx's exporter imports it
     model = model.cpu().eval()
     minimum = model.encoder.min_points()
     if num_points < minimum:
@@ -167,8 +169,9 @@ def export_onnx(model, path, num_points: int = NUM_POINTS, check_batches=(1, 8),
     ``atol`` (default :func:`default_tolerance`). Returns the check report; raises
     :class:`ExportMismatch` otherwise.
     """
-    import onnxruntime
+    from hspose.extras import require
 
+    onnxruntime = require("onnxruntime", "export", "hspose export (it checks the graph in onnxruntime)")
     path = Path(path)
     model = model.cpu().eval()
     atol = default_tolerance(model.config) if atol is None else float(atol)

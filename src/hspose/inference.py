@@ -42,6 +42,7 @@ __all__ = [
     "FramePoses",
     "SkippedObject",
     "MIN_POINTS",
+    "MAX_DEPTH",
     "NAMED_INTRINSICS",
     "frame_generator",
     "draw_keep_sets",
@@ -51,9 +52,15 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-# Fewer valid depth pixels than this and an object is skipped (a pose from a handful of points
-# is noise; the official evaluation only refuses below 2).
+# Fewer valid depth pixels inside its mask than this and an object is skipped (a pose from a
+# handful of points is noise; the official evaluation only refuses below 2). Counted on the mask
+# in the original image, not on the resampled 256x256 crop, whose nearest-neighbour upsampling
+# repeats the pixels of a small object.
 MIN_POINTS = 50
+# Depth beyond this many metres is out of range and dropped: commodity RGB-D cameras (RealSense
+# D400, Kinect, the REAL275 Structure sensor) measure at most about 10 m, and NOCS scenes lie within
+# 2 m. The largest value of an integer depth type (65535 in a uint16 PNG) means "saturated".
+MAX_DEPTH = 10.0
 NAMED_INTRINSICS = {"real275": REAL275, "camera25": CAMERA25}
 
 
@@ -71,13 +78,15 @@ class FramePoses(list):
     ``indices[i]`` is the mask index of ``self[i]``; ``skipped`` lists the other masks with a reason.
     """
 
-    def __init__(self, poses=(), indices=(), skipped=()):
+    def __init__(self, poses=(), indices=(), skipped=(), warnings=()):
         super().__init__(poses)
         self.indices: list[int] = list(indices)
         self.skipped: list[SkippedObject] = list(skipped)
+        self.warnings: list[str] = list(warnings)
 
     def __repr__(self) -> str:
-        return f"FramePoses({list.__repr__(self)}, indices={self.indices}, skipped={self.skipped})"
+        return (f"FramePoses({list.__repr__(self)}, indices={self.indices}, skipped={self.skipped}, "
+                f"warnings={self.warnings})")
 
 
 def draw_keep_sets(generator: torch.Generator, num_points: int, rate: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
@@ -135,6 +144,41 @@ def _check_depth(depth) -> np.ndarray:
     return depth
 
 
+def _usable_depth(depth: np.ndarray, depth_scale: float, max_depth: float):
+    """``depth`` with saturated and out-of-range pixels set to 0 (missing), and the two masks dropped.
+
+    Saturated: the largest value of an integer dtype (a sensor's "too far / no return" code).
+    Out of range: beyond ``max_depth`` metres, or (float images) ±inf.
+    """
+    if np.issubdtype(depth.dtype, np.integer):
+        saturated = depth == np.iinfo(depth.dtype).max
+        metres = depth.astype(np.float64) / depth_scale
+        far = ~saturated & (metres > max_depth)
+    else:
+        saturated = np.zeros(depth.shape, bool)
+        with np.errstate(invalid="ignore"):
+            far = np.isinf(depth) | (depth.astype(np.float64) / depth_scale > max_depth)
+    if saturated.any() or far.any():
+        depth = depth.copy()
+        depth[saturated | far] = 0
+    return depth, saturated, far
+
+
+def _valid_pixels(depth: np.ndarray) -> np.ndarray:
+    if np.issubdtype(depth.dtype, np.floating):
+        return np.isfinite(depth) & (depth > 0)
+    return depth > 0
+
+
+def _dropped_text(saturated: int, far: int, max_depth: float) -> str:
+    parts = []
+    if saturated:
+        parts.append(f"{saturated} saturated")
+    if far:
+        parts.append(f"{far} out-of-range (> {max_depth:g} m)")
+    return " and ".join(parts) + " depth pixels dropped" if parts else ""
+
+
 def _check_masks(masks, shape: tuple[int, int]) -> np.ndarray:
     masks = np.asarray(masks)
     if masks.ndim != 3 or masks.shape[1:] != shape:
@@ -189,7 +233,9 @@ class _TorchBackend:
 
 class _OnnxBackend:
     def __init__(self, path, threads: int | None):
-        import onnxruntime
+        from hspose.extras import require
+
+        onnxruntime = require("onnxruntime", "export", "running an exported ONNX graph")
 
         options = onnxruntime.SessionOptions()
         if threads is not None:
@@ -212,13 +258,17 @@ class _OnnxBackend:
 class PoseEstimator:
     """Category-level pose and size of every segmented object of a depth frame."""
 
-    def __init__(self, backend, num_points: int = NUM_POINTS, seed: int = 0, min_points: int = MIN_POINTS):
+    def __init__(self, backend, num_points: int = NUM_POINTS, seed: int = 0, min_points: int = MIN_POINTS,
+                 max_depth: float = MAX_DEPTH):
         if backend.num_points is not None and num_points != backend.num_points:
             raise ValueError(f"this backend takes exactly {backend.num_points} points per object, got {num_points}")
         if num_points < backend.min_points:
             raise ValueError(f"num_points={num_points} is below the network's minimum {backend.min_points}")
         if min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {min_points}")
+        if not np.isfinite(max_depth) or max_depth <= 0:
+            raise ValueError(f"max_depth must be a positive number of metres, got {max_depth}")
+        self.max_depth = float(max_depth)
         self.backend = backend
         self.num_points = int(num_points)
         self.seed = int(seed)
@@ -227,7 +277,8 @@ class PoseEstimator:
 
     @classmethod
     def from_checkpoint(cls, path, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
-                        threads: int | None = None, min_points: int = MIN_POINTS) -> PoseEstimator:
+                        threads: int | None = None, min_points: int = MIN_POINTS,
+                        max_depth: float = MAX_DEPTH) -> PoseEstimator:
         """An hspose checkpoint, or an official HS-Pose / GPV-Pose ``model.pth`` (converted on load).
 
         ``threads`` sets ``torch.set_num_threads`` (process-wide) when given.
@@ -236,19 +287,20 @@ class PoseEstimator:
 
         if threads is not None:
             torch.set_num_threads(int(threads))
-        return cls.from_model(load_model(path, device), device, num_points, seed, min_points)
+        return cls.from_model(load_model(path, device), device, num_points, seed, min_points, max_depth)
 
     @classmethod
     def from_model(cls, model, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
-                   min_points: int = MIN_POINTS) -> PoseEstimator:
+                   min_points: int = MIN_POINTS, max_depth: float = MAX_DEPTH) -> PoseEstimator:
         """Wrap an in-memory :class:`~hspose.model.hspose.HSPose` (put in eval mode on ``device``)."""
-        return cls(_TorchBackend(model.to(device).eval(), device), num_points, seed, min_points)
+        return cls(_TorchBackend(model.to(device).eval(), device), num_points, seed, min_points, max_depth)
 
     @classmethod
-    def from_onnx(cls, path, seed: int = 0, threads: int | None = None, min_points: int = MIN_POINTS) -> PoseEstimator:
+    def from_onnx(cls, path, seed: int = 0, threads: int | None = None, min_points: int = MIN_POINTS,
+                  max_depth: float = MAX_DEPTH) -> PoseEstimator:
         """An ONNX graph written by ``hspose export`` (run by onnxruntime on CPU)."""
         backend = _OnnxBackend(path, threads)
-        return cls(backend, backend.num_points, seed, min_points)
+        return cls(backend, backend.num_points, seed, min_points, max_depth)
 
     def warmup(self, batch_size: int = 2, repeats: int = 2) -> None:
         """Run the network on random clouds so the first real frame does not pay for allocations."""
@@ -274,7 +326,9 @@ class PoseEstimator:
             frame_index: mixes into the seed, as frame ``frame_index`` of an evaluation run.
         Returns:
             :class:`FramePoses`, one ``ObjectPose`` per object with at least ``min_points`` valid
-            depth pixels; the others are in ``.skipped`` with the reason. No objects → empty.
+            depth pixels inside its mask; the others are in ``.skipped`` with the reason. Saturated
+            pixels (the dtype's largest value) and depth beyond ``max_depth`` metres are dropped
+            first, counted in the skip reason or in ``.warnings``. No objects → empty.
         """
         start = time.perf_counter()
         depth = _check_depth(depth)
@@ -287,14 +341,44 @@ class PoseEstimator:
         scores = np.ones(count) if scores is None else _check_vector(scores, count, "scores")
         if bboxes is not None:
             bboxes = _check_vector(bboxes, count, "bboxes", 4).astype(np.int64)
+        depth, saturated, far = _usable_depth(depth, float(depth_scale), self.max_depth)
+        valid = _valid_pixels(depth)
+        skipped, warnings, candidates = [], [], []
+        for index in range(count):
+            pixels = int(np.count_nonzero(masks[index]))
+            if pixels == 0:
+                skipped.append(SkippedObject(index, int(category[index]), "empty mask"))
+                continue
+            with_depth = int(np.count_nonzero(valid & masks[index]))
+            dropped = _dropped_text(int(np.count_nonzero(saturated & masks[index])),
+                                    int(np.count_nonzero(far & masks[index])), self.max_depth)
+            if with_depth < self.min_points:
+                reason = (f"too few points with depth: {with_depth} of the mask's {pixels} pixels have valid "
+                          f"depth, need at least {self.min_points}")
+                reason += f" ({dropped})" if dropped else ""
+                skipped.append(SkippedObject(index, int(category[index]), reason))
+                continue
+            if dropped:
+                warnings.append(f"object {index} ({CATEGORY_NAMES[category[index]]}): {dropped} inside its mask")
+            candidates.append(index)
         rng = np.random.default_rng([self.seed, int(frame_index)])
-        points, kept, skipped_raw = frame_object_points(depth, K, masks, bboxes, self.num_points, rng,
-                                                        min_points=self.min_points, depth_scale=float(depth_scale))
-        skipped = [SkippedObject(int(i), int(category[i]), reason) for i, reason in skipped_raw]
+        chosen = np.asarray(candidates, dtype=np.int64)
+        # The crop stage still refuses a crop with fewer than 2 points (the official minimum), which a
+        # sparse mask can reach after resampling even with enough pixels in the image.
+        points, kept, skipped_raw = frame_object_points(depth, K, masks[chosen], None if bboxes is None else
+                                                        bboxes[chosen], self.num_points, rng, min_points=2,
+                                                        depth_scale=float(depth_scale))
+        kept = chosen[kept]
+        skipped += [SkippedObject(int(chosen[i]), int(category[chosen[i]]), reason) for i, reason in skipped_raw]
+        for message in warnings:
+            log.warning("%s", message)
         timings = {"preprocess": time.perf_counter() - start, "network": 0.0, "assembly": 0.0}
         if len(kept) == 0:
             self.last_timings = timings
-            return FramePoses(skipped=skipped)
+            skipped.sort(key=lambda s: s.index)
+            for item in skipped:
+                log.info("object %d (%s) skipped: %s", item.index, CATEGORY_NAMES[item.category], item.reason)
+            return FramePoses(skipped=skipped, warnings=warnings)
 
         tic = time.perf_counter()
         keep1, keep2 = draw_keep_sets(frame_generator(self.seed, frame_index), self.num_points, self.backend.pool_rate)
@@ -316,4 +400,4 @@ class PoseEstimator:
         self.last_timings = timings
         for item in skipped:
             log.info("object %d (%s) skipped: %s", item.index, CATEGORY_NAMES[item.category], item.reason)
-        return FramePoses(poses, indices, skipped)
+        return FramePoses(poses, indices, skipped, warnings)

@@ -122,8 +122,8 @@ def test_skipped_objects_and_invalid_depth(estimator, scene):
     poses = estimator.estimate(depth, scene["K"], np.concatenate([masks, empty]), CATEGORIES + ["laptop"])
     assert poses.indices == [0, 2, 3, 4]
     assert [(s.index, s.category) for s in poses.skipped] == [(1, 1), (5, 4)]
-    # counted on the 256x256 nearest crop, as in evaluation (pixels may repeat)
-    assert re.fullmatch(r"too few points with depth: \d+ points with depth in the crop, need at least 50",
+    # counted on the mask in the image, not on the resampled crop
+    assert re.fullmatch(r"too few points with depth: 12 of the mask's \d+ pixels have valid depth, need at least 50",
                         poses.skipped[0].reason)
     assert poses.skipped[1].reason == "empty mask"
     for pose in poses:

@@ -79,7 +79,7 @@ def test_predict_explicit_ids_and_detections_pickle(files, scene):
     data = json.loads(out.read_text())
     assert [o["detection"] for o in data["objects"]] == [0, 1, 3, 4]
     assert data["objects"][0]["score"] == pytest.approx(0.9)
-    assert data["skipped"][0]["detection"] == 2 and "too few points" in data["skipped"][0]["reason"]
+    assert data["skipped"][0] == {"detection": 2, "category": "camera", "reason": "empty mask"}
 
 
 def test_predict_directory(files, tmp_path):

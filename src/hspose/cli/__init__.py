@@ -15,7 +15,7 @@ import sys
 
 import hspose
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "describe_os_error"]
 
 
 def _command_modules():
@@ -49,12 +49,26 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0
+    from hspose.extras import MissingExtra
+
     try:
         return int(args._run(args) or 0)
-    except (ValueError, FileNotFoundError) as error:
-        # Bad input is reported in one line, never as a traceback deep inside.
+    except (ValueError, MissingExtra) as error:
+        # Bad input and missing extras are reported in one line, never as a traceback deep inside.
         logging.getLogger("hspose").error("%s", error)
         return 2
+    except OSError as error:
+        # Unreadable inputs, unwritable outputs, a full disk: one line naming the path.
+        logging.getLogger("hspose").error("%s", describe_os_error(error))
+        return 2
+
+
+def describe_os_error(error: OSError) -> str:
+    """``path: reason`` for an OSError (both paths of a failed rename), else its text."""
+    if error.filename is None:
+        return str(error)
+    names = f"{error.filename} -> {error.filename2}" if error.filename2 is not None else f"{error.filename}"
+    return f"{names}: {error.strerror or error}"
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ __all__ = [
     "backproject",
     "decode_depth",
     "load_depth",
+    "load_depth_input",
     "read_png",
     "CAMERA_NO_DEPTH",
     "intrinsics_for",
@@ -116,6 +117,47 @@ def decode_depth(array: np.ndarray, where: str = "depth") -> np.ndarray:
 def load_depth(path) -> np.ndarray:
     """(H, W) uint16 depth units (mm for NOCS) from a REAL275 or CAMERA ``_depth.png``."""
     return decode_depth(read_png(path, "depth PNG"), str(path))
+
+
+def load_depth_input(path, what: str = "depth image") -> np.ndarray:
+    """(H, W) depth of a user's frame (``hspose predict --depth``), refusing images that are not depth.
+
+    Accepted, by the decoded image's mode and dtype:
+
+    * single-channel 16-bit (PNG ``I;16``, the REAL275 / RealSense / Kinect format) or 32-bit
+      integer (``I``) within 0..65535: returned as uint16;
+    * single-channel float (``F``, e.g. a float TIFF): returned as float32 (NaN = no depth);
+    * 8-bit three/four-channel images only when they are a plausible NOCS CAMERA encoding
+      (design/nocs.md §1.2: depth = 256·G + R, 32001 = no depth): every decoded value at most
+      32001, and not a grey image stored as RGB. A colour photo has green values above 125 almost
+      everywhere and a NOCS mask PNG has 255 backgrounds, so both are refused.
+
+    Refused with a hint: 8-bit single-channel (``L``, ``P``, ``1``; masks and grey photos), an
+    8-bit colour image that is not a CAMERA encoding, anything else. The dataset readers keep
+    :func:`load_depth`, which trusts the NOCS layout.
+    """
+    array = read_png(path, what)
+    hint = ("--depth needs a single-channel 16-bit PNG of depth units (millimetres by default, see "
+            "--depth-scale), a float image, or a NOCS CAMERA-encoded depth PNG")
+    if array.ndim == 2:
+        if array.dtype == np.uint16:
+            return array
+        if array.dtype == np.uint8 or array.dtype == bool:
+            raise ValueError(f"{path}: an 8-bit single-channel image (a mask or a grey picture?) is not a depth "
+                             f"image; {hint}")
+        if np.issubdtype(array.dtype, np.integer):
+            return decode_depth(array, str(path))
+        if np.issubdtype(array.dtype, np.floating):
+            return array.astype(np.float32)
+    elif array.ndim == 3 and array.shape[2] in (3, 4) and array.dtype == np.uint8:
+        rgb = array[:, :, :3]
+        grey = bool((rgb[:, :, 0] == rgb[:, :, 1]).all() and (rgb[:, :, 1] == rgb[:, :, 2]).all())
+        encoded = rgb[:, :, 1].astype(np.int32) * 256 + rgb[:, :, 0].astype(np.int32)
+        if not grey and int(encoded.max(initial=0)) <= CAMERA_NO_DEPTH:
+            return decode_depth(array, str(path))
+        kind = "a grey image stored as RGB (a mask?)" if grey else "a colour image (green values above 125)"
+        raise ValueError(f"{path}: {kind}, not a depth image; {hint}")
+    raise ValueError(f"{path}: image of shape {array.shape} and dtype {array.dtype} is not a depth image; {hint}")
 
 
 def intrinsics_for(root, source: str) -> Intrinsics:

@@ -16,6 +16,17 @@ from hspose.categories import CATEGORY_NAMES
 __all__ = ["plot_ap_curves", "plot_metric_vs_outlier_ratio"]
 
 
+
+def _save_figure(fig, path) -> None:
+    # Rendered in memory, then written atomically: an interrupted save never leaves half a PNG.
+    import io
+
+    from hspose.fileio import atomic_write_bytes
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format=Path(path).suffix.lstrip(".") or "png")
+    atomic_write_bytes(path, buffer.getvalue())
+
 def _pyplot():
     import matplotlib
 
@@ -38,7 +49,7 @@ def _curve_plot(plt, x, rows, xlabel, title, path):
     ax.set_title(title)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    fig.savefig(path)
+    _save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -137,6 +148,6 @@ def plot_metric_vs_outlier_ratio(
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_path)
+    _save_figure(fig, out_path)
     plt.close(fig)
     return out_path

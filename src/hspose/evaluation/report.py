@@ -10,6 +10,7 @@ from pathlib import Path
 
 from hspose.categories import CATEGORY_NAMES
 from hspose.evaluation.plots import plot_ap_curves
+from hspose.fileio import atomic_write_bytes
 
 __all__ = ["format_table", "write_report", "IOU_LABELS", "POSE_COLUMNS"]
 
@@ -113,12 +114,12 @@ def write_report(
     for heading, body in (extra_sections or {}).items():
         lines += [f"## {heading}", "", body.rstrip(), ""]
     report = out_dir / "report.md"
-    report.write_text("\n".join(lines))
+    atomic_write_bytes(report, "\n".join(lines).encode())
     payload = {"title": title}
     for m in (metrics_nocs, metrics_box):
         if m is not None:
             payload[m.iou] = m.to_dict()
     if speed:
         payload["speed"] = dict(speed)
-    (out_dir / "metrics.json").write_text(json.dumps(_json_safe(payload), indent=1, ensure_ascii=False))
+    atomic_write_bytes(out_dir / "metrics.json", json.dumps(_json_safe(payload), indent=1, ensure_ascii=False).encode())
     return report

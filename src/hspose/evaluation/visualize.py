@@ -10,7 +10,7 @@ from PIL import Image, ImageDraw
 
 from hspose.evaluation.boxes import box_corners
 
-__all__ = ["project_points", "box_corners", "box_edges", "draw_pose_boxes"]
+__all__ = ["project_points", "box_corners", "box_edges", "draw_pose_boxes", "draw_masks", "instance_colours"]
 
 
 def project_points(points: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -82,3 +82,32 @@ def draw_pose_boxes(
             for k in range(3):
                 segment(t, t + r[:, k] * s[k] / 2, _AXIS_COLOURS[k])
     return np.asarray(canvas)
+
+
+def instance_colours(count: int) -> np.ndarray:
+    """(count, 3) uint8 distinct saturated colours (hues spaced by the golden angle)."""
+    hues = (np.arange(count) * 0.61803398875) % 1.0
+    k = (np.array([5.0, 3.0, 1.0])[None] + hues[:, None] * 6.0) % 6.0
+    rgb = 1.0 - np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)  # HSV → RGB at S = V = 1
+    return (rgb * 255).round().astype(np.uint8)
+
+
+def draw_masks(image_rgb: np.ndarray, masks: np.ndarray, colours=None, alpha: float = 0.4) -> np.ndarray:
+    """Tint each instance mask (M, H, W) bool onto a copy of an (H, W, 3) uint8 image, outline fully opaque."""
+    image_rgb = np.asarray(image_rgb)
+    masks = np.asarray(masks, dtype=bool)
+    if image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {image_rgb.shape} {image_rgb.dtype}")
+    if masks.ndim != 3 or masks.shape[1:] != image_rgb.shape[:2]:
+        raise ValueError(f"masks must be (M, {image_rgb.shape[0]}, {image_rgb.shape[1]}), got {masks.shape}")
+    colours = instance_colours(len(masks)) if colours is None else np.asarray(colours, np.uint8).reshape(-1, 3)
+    out = image_rgb.astype(np.float32)
+    for mask, colour in zip(masks, colours):
+        out[mask] = (1 - alpha) * out[mask] + alpha * colour
+        inner = mask.copy()
+        inner[1:] &= mask[:-1]
+        inner[:-1] &= mask[1:]
+        inner[:, 1:] &= mask[:, :-1]
+        inner[:, :-1] &= mask[:, 1:]
+        out[mask & ~inner] = colour
+    return out.round().astype(np.uint8)

@@ -44,19 +44,24 @@ class Intrinsics:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "intrinsics") -> Intrinsics:
-        try:
-            if "K" in data:
-                return cls.from_matrix(data["K"], data.get("width", 640), data.get("height", 480))
-            return cls(
-                float(data["fx"]),
-                float(data["fy"]),
-                float(data["cx"]),
-                float(data["cy"]),
-                int(data.get("width", 640)),
-                int(data.get("height", 480)),
-            )
-        except (KeyError, TypeError) as error:
-            raise ValueError(f"{where}: needs fx, fy, cx, cy (or K), missing/invalid {error}") from None
+        def number(key, kind=float, default=None):
+            if key not in data and default is None:
+                raise ValueError(f"{where}: needs fx, fy, cx, cy (or K), missing {key!r}")
+            value = data.get(key, default)
+            try:
+                if isinstance(value, bool):
+                    raise TypeError
+                return kind(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: key {key!r} must be a number, got {value!r}") from None
+
+        if "K" in data:
+            try:
+                return cls.from_matrix(data["K"], number("width", int, 640), number("height", int, 480))
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"{where}: key 'K' must be a 3x3 matrix of numbers ({error})") from None
+        return cls(number("fx"), number("fy"), number("cx"), number("cy"), number("width", int, 640),
+                   number("height", int, 480))
 
     @classmethod
     def from_json(cls, path, key: str | None = None) -> Intrinsics:
