@@ -41,24 +41,31 @@ class MaskRCNNDetector:
         score_threshold: detections scoring lower are dropped.
         mask_threshold: a pixel belongs to an instance where its soft mask is at least this.
         device: torch device of the network.
-        model: an already built torchvision Mask R-CNN (skips construction; ``weights`` then only
-            names the COCO categories).
+        model: an already built Mask R-CNN, or any module with torchvision's detection interface
+            (skips construction).
+        coco_names: the class name of each label index (default: the weights' COCO metadata).
     """
 
     def __init__(self, weights="DEFAULT", score_threshold: float = 0.5, mask_threshold: float = 0.5,
-                 device: str = "cpu", model=None):
+                 device: str = "cpu", model=None, coco_names=None):
         if not 0.0 <= score_threshold <= 1.0:
             raise ValueError(f"score_threshold must be in [0, 1], got {score_threshold}")
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
-        detection = _torchvision().models.detection
-        enum = detection.MaskRCNN_ResNet50_FPN_V2_Weights
-        if isinstance(weights, str):
-            weights = enum.verify(weights)
-        if model is None:
-            model = detection.maskrcnn_resnet50_fpn_v2(weights=weights, weights_backbone=None)
-        # The class names are static metadata of the weights enum: known without any download.
-        self.coco_names = list((weights or enum.DEFAULT).meta["categories"])
+        if model is None or coco_names is None:
+            detection = _torchvision().models.detection
+            enum = detection.MaskRCNN_ResNet50_FPN_V2_Weights
+            if isinstance(weights, str):
+                weights = enum.verify(weights)
+            if model is None:
+                model = detection.maskrcnn_resnet50_fpn_v2(weights=weights, weights_backbone=None)
+            if coco_names is None:
+                # Static metadata of the weights enum: known without any download.
+                coco_names = (weights or enum.DEFAULT).meta["categories"]
+        self.coco_names = list(coco_names)
+        missing = [name for name in COCO_TO_NOCS if name not in self.coco_names]
+        if missing:
+            raise ValueError(f"maskrcnn-coco: the model's classes lack {missing}")
         self.label_to_nocs = {self.coco_names.index(coco): nocs for coco, nocs in COCO_TO_NOCS.items()}
         self.model = model.to(device).eval()
         self.device = torch.device(device)
