@@ -7,8 +7,15 @@ import pytest
 import torch
 from PIL import Image
 
-from hspose.detect import Detections, FixedDetections, as_detections, filter_detections, from_mask_png, from_pickle
-from hspose.detect import load_detector
+from hspose.detect import (
+    Detections,
+    FixedDetections,
+    as_detections,
+    filter_detections,
+    from_mask_png,
+    from_pickle,
+    load_detector,
+)
 from hspose.detect.maskrcnn import COCO_TO_NOCS, MaskRCNNDetector
 from hspose.extras import MissingExtra, require
 
@@ -64,9 +71,9 @@ def test_file_detectors(tmp_path):
     assert det.id_key == "instance_id" and det.ids.tolist() == [3, 7] and det.categories == ["bowl", "mug"]
     np.testing.assert_array_equal(det.masks, masks[::-1])
     with open(tmp_path / "d.pkl", "wb") as f:
+        boxes = np.array([[5, 5, 15, 15], [5, 17, 15, 27]])
         pickle.dump({"pred_class_ids": np.array([6, 2]), "pred_scores": np.array([0.8, 0.6]),
-                     "pred_masks": np.moveaxis(masks, 0, 2), "pred_bboxes": np.array([[5, 5, 15, 15], [5, 17, 15, 27]])},
-                    f)
+                     "pred_masks": np.moveaxis(masks, 0, 2), "pred_bboxes": boxes}, f)
     det = from_pickle(tmp_path / "d.pkl")
     assert det.categories == [5, 1] and det.id_key == "detection"  # 1-based NOCS ids → 0-based
     fixed = FixedDetections(det, "d.pkl")

@@ -27,11 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hspose.cli._outputs import check_writable_folder
     from hspose.evaluation import compute_nocs_map, load_frame_results
     from hspose.evaluation.report import format_table, write_report
 
-    frames = load_frame_results(args.directory, args.pattern)
     out = args.out if args.out is not None else args.directory.parent / f"{args.directory.name}_report"
+    check_writable_folder(out, "--out")
+    frames = load_frame_results(args.directory, args.pattern)
     nocs = compute_nocs_map(frames, iou="nocs") if args.iou in ("nocs", "both") else None
     box = compute_nocs_map(frames, iou="box") if args.iou in ("box", "both") else None
     primary = nocs if nocs is not None else box

@@ -18,8 +18,13 @@ def add_arguments(parser):
 
 def run(args) -> int:
     from hspose.checkpoint import load_model
+    from hspose.cli._outputs import check_writable_file
     from hspose.export import export_onnx
+    from hspose.extras import require
 
+    check_writable_file(args.out, "--out")  # before the half minute of tracing and checking
+    for module in ("onnx", "onnxruntime", "onnxscript"):
+        require(module, "export", "hspose export")
     model = load_model(args.checkpoint)
     report = export_onnx(model, args.out, num_points=args.num_points, check_batches=tuple(args.check_batches),
                          atol=args.atol, seed=args.seed)
