@@ -1,10 +1,15 @@
 """End-to-end latency of PoseEstimator.estimate (depth + 5 masks at 640x480 → poses) and its parts,
-PyTorch eager vs ONNX Runtime, CPU, 2 threads, side by side in one run.
+PyTorch eager vs ONNX Runtime, CPU, 2 threads, side by side in one run; then the per-frame parts of
+the camera path (``hspose predict --stream``: detector, preprocessing, network).
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_predict.py [--preset D0] [--repeats 10]
 
 Parts: preprocessing (checks, crops, back-projection, sampling), network (the forward, pose
 assembly included, as it is inside both graphs) and assembly (outputs → ObjectPose list).
+Camera path: :func:`hspose.stream.predict_frame` on a 640x480 colour + depth frame, with
+torchvision's COCO Mask R-CNN (``maskrcnn-coco``; random weights, no download: its latency does not
+depend on the weights beyond the number of final detections) when torchvision loads, and with a
+detector that returns fixed masks (the detector's cost is then only the output checks).
 Weights are random (latency does not depend on them).
 """
 
@@ -60,6 +65,35 @@ def measure(estimator, depth, masks, categories, repeats):
     return {k: 1000 * statistics.median(v) for k, v in rows.items()}
 
 
+def measure_camera_path(estimator, depth, masks, categories, repeats):
+    """Median ms per frame of detector / preprocess / network through hspose.stream.predict_frame."""
+    from hspose.detect import Detections
+    from hspose.detect.maskrcnn import MaskRCNNDetector
+    from hspose.extras import MissingExtra
+    from hspose.stream import Frame, predict_frame
+
+    color = np.zeros((*depth.shape, 3), np.uint8)
+    for i, mask in enumerate(masks):
+        color[mask] = (60 + 40 * i, 200 - 30 * i, 90)
+    frame = Frame("bench", color, depth, REAL275.as_matrix(), 1000.0)
+    detectors = {"fixed masks": lambda image: Detections(masks, categories, np.full(len(masks), 0.9))}
+    try:
+        torch.manual_seed(0)
+        detectors["maskrcnn-coco"] = MaskRCNNDetector(weights=None, score_threshold=0.0)
+    except MissingExtra as error:
+        print(f"maskrcnn-coco not measured: {error}")
+    rows = {}
+    for name, detector in detectors.items():
+        predict_frame(frame, detector, estimator, 0)  # warm-up
+        parts = {"detector": [], "preprocess": [], "network": []}
+        for index in range(repeats):
+            _, _, timings = predict_frame(frame, detector, estimator, index)
+            for key in parts:
+                parts[key].append(timings[key])
+        rows[name] = {k: 1000 * statistics.median(v) for k, v in parts.items()}
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="D0")
@@ -85,6 +119,14 @@ def main():
     for key in ("preprocess", "network", "assembly", "end-to-end"):
         a, b = results["PyTorch"][key], results["ONNX Runtime"][key]
         print(f"{key:<14}{a:14.2f}{b:14.2f}{b / a:14.2f}")
+
+    camera = measure_camera_path(PoseEstimator.from_model(model), depth, masks, categories, args.repeats)
+    print(f"\ncamera path (hspose.stream.predict_frame, PyTorch), ms per frame, median of {args.repeats}")
+    print(f"{'detector':<14}{'detector':>12}{'preprocess':>12}{'network':>12}{'frames/s':>10}")
+    for name, row in camera.items():
+        total = sum(row.values())
+        print(f"{name:<14}{row['detector']:12.2f}{row['preprocess']:12.2f}{row['network']:12.2f}"
+              f"{1000 / total:10.2f}")
 
 
 if __name__ == "__main__":

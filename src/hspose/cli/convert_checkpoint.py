@@ -18,7 +18,9 @@ def run(args) -> int:
     import torch
 
     from hspose.checkpoint import _read, official_to_checkpoint, save_checkpoint
+    from hspose.cli._outputs import check_writable_file
 
+    check_writable_file(args.out, "out")
     data = _read(Path(args.official))
     checkpoint = official_to_checkpoint(data, preset=args.preset)
     payload = {k: v for k, v in checkpoint.items() if k not in ("format", "version")}

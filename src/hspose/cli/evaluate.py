@@ -39,6 +39,9 @@ def run(args) -> int:
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
     out = Path(args.out) if args.out else Path(config.train.out_dir) / "eval"
+    from hspose.cli._outputs import check_writable_folder
+
+    check_writable_folder(out, "--out")
     evaluate_checkpoints(config, args.checkpoint, out, labels=args.label, split=args.split or config.eval.split,
                          detections=detections, seeds=args.seeds, outlier_ratios=ratios, visualize=args.visualize,
                          max_frames=args.max_frames if args.max_frames is not None else config.eval.max_frames,
