@@ -8,16 +8,21 @@ Parts: preprocessing (checks, crops, back-projection, sampling), network (the fo
 assembly included, as it is inside both graphs) and assembly (outputs → ObjectPose list).
 Camera path: :func:`hspose.stream.predict_frame` on a 640x480 colour + depth frame, with
 torchvision's COCO Mask R-CNN (``maskrcnn-coco``; random weights, no download: its latency does not
-depend on the weights beyond the number of final detections) when torchvision loads, and with a
-detector that returns fixed masks (the detector's cost is then only the output checks).
+depend on the weights beyond the number of final detections), and with a detector that returns
+fixed masks (the detector's cost is then only the output checks). Where the torchvision wheel's
+compiled ops do not load (the PyPI wheel on torch+cpu), the tests' shim
+(``tests/detect/torchvision_cpu_shim.py``: NMS and RoIAlign in plain PyTorch) stands in for them
+and the row says so: an upper bound on what compiled ops take.
 Weights are random (latency does not depend on them).
 """
 
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -65,7 +70,7 @@ def measure(estimator, depth, masks, categories, repeats):
     return {k: 1000 * statistics.median(v) for k, v in rows.items()}
 
 
-def measure_camera_path(estimator, depth, masks, categories, repeats):
+def measure_camera_path(estimator, depth, masks, categories, repeats, detector_repeats):
     """Median ms per frame of detector / preprocess / network through hspose.stream.predict_frame."""
     from hspose.detect import Detections
     from hspose.detect.maskrcnn import MaskRCNNDetector
@@ -77,16 +82,29 @@ def measure_camera_path(estimator, depth, masks, categories, repeats):
         color[mask] = (60 + 40 * i, 200 - 30 * i, 90)
     frame = Frame("bench", color, depth, REAL275.as_matrix(), 1000.0)
     detectors = {"fixed masks": lambda image: Detections(masks, categories, np.full(len(masks), 0.9))}
+    name = "maskrcnn-coco"
+    try:
+        import torchvision  # noqa: F401
+    except RuntimeError:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "detect"))
+        import torchvision_cpu_shim
+
+        torchvision_cpu_shim.install()
+        name = "maskrcnn-coco*"
+        print("* torchvision's compiled ops do not load here: NMS and RoIAlign run in plain PyTorch "
+              "(tests/detect/torchvision_cpu_shim.py), an upper bound")
+    except ImportError:
+        pass
     try:
         torch.manual_seed(0)
-        detectors["maskrcnn-coco"] = MaskRCNNDetector(weights=None, score_threshold=0.0)
+        detectors[name] = MaskRCNNDetector(weights=None, score_threshold=0.0)
     except MissingExtra as error:
         print(f"maskrcnn-coco not measured: {error}")
     rows = {}
     for name, detector in detectors.items():
         predict_frame(frame, detector, estimator, 0)  # warm-up
         parts = {"detector": [], "preprocess": [], "network": []}
-        for index in range(repeats):
+        for index in range(repeats if name == "fixed masks" else detector_repeats):
             _, _, timings = predict_frame(frame, detector, estimator, index)
             for key in parts:
                 parts[key].append(timings[key])
@@ -94,17 +112,7 @@ def measure_camera_path(estimator, depth, masks, categories, repeats):
     return rows
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="D0")
-    parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    model = HSPose(HSPoseConfig.preset(args.preset)).eval()
-    depth, masks = box_scene()
-    categories = ["bottle", "bowl", "camera", "can", "mug"]
+def runtime_table(model, depth, masks, categories, args):
     with tempfile.TemporaryDirectory() as tmp:
         tic = time.perf_counter()
         report = export_onnx(model, os.path.join(tmp, "model.onnx"), check_batches=(1, 5))
@@ -120,8 +128,26 @@ def main():
         a, b = results["PyTorch"][key], results["ONNX Runtime"][key]
         print(f"{key:<14}{a:14.2f}{b:14.2f}{b / a:14.2f}")
 
-    camera = measure_camera_path(PoseEstimator.from_model(model), depth, masks, categories, args.repeats)
-    print(f"\ncamera path (hspose.stream.predict_frame, PyTorch), ms per frame, median of {args.repeats}")
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="D0")
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--detector-repeats", type=int, default=3, help="frames timed with Mask R-CNN")
+    parser.add_argument("--camera-only", action="store_true", help="skip the PyTorch vs ONNX Runtime table")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = HSPose(HSPoseConfig.preset(args.preset)).eval()
+    depth, masks = box_scene()
+    categories = ["bottle", "bowl", "camera", "can", "mug"]
+    if not args.camera_only:
+        runtime_table(model, depth, masks, categories, args)
+    camera = measure_camera_path(PoseEstimator.from_model(model), depth, masks, categories, args.repeats,
+                                 args.detector_repeats)
+    print(f"\ncamera path (hspose.stream.predict_frame, PyTorch), ms per frame, median of {args.repeats} "
+          f"({args.detector_repeats} with Mask R-CNN)")
     print(f"{'detector':<14}{'detector':>12}{'preprocess':>12}{'network':>12}{'frames/s':>10}")
     for name, row in camera.items():
         total = sum(row.values())

@@ -112,6 +112,7 @@ def test_load_detector_from_a_module_a_file_and_a_class(tmp_path, monkeypatch):
 
 # torchvision's COCO label indices of the classes that matter here (and two that must be ignored).
 COCO_LABELS = {"person": 1, "bottle": 44, "cup": 47, "bowl": 51, "laptop": 73, "tv": 72}
+COCO_LABELS_OF_NOCS = [COCO_LABELS[name] for name in ("bottle", "cup", "bowl", "laptop")]
 
 
 def coco_names():
@@ -174,23 +175,37 @@ def test_maskrcnn_maps_coco_to_nocs_and_thresholds_scores():
 
 
 def test_torchvision_maskrcnn_builds_and_runs_without_download():
+    import torchvision_cpu_shim
+
     try:
+        torchvision_cpu_shim.install()  # the PyPI wheel's compiled ops do not load on torch+cpu
         require("torchvision", "detect", "the maskrcnn-coco detector")
-    except MissingExtra as error:
+    except (MissingExtra, ImportError) as error:
         pytest.skip(str(error))
     torch.manual_seed(0)
     detector = MaskRCNNDetector(weights=None, score_threshold=0.0)
-    detector.model.transform.min_size, detector.model.transform.max_size = (96,), 128  # small and fast
-    detector.model.roi_heads.score_thresh = 0.0  # random weights score every class near 1/91
+    model = detector.model
+    model.transform.min_size, model.transform.max_size = (96,), 128  # small and fast
+    model.rpn._pre_nms_top_n["testing"], model.rpn._post_nms_top_n["testing"] = 100, 30
+    model.roi_heads.score_thresh, model.roi_heads.detections_per_img = 0.0, 12
+    # random weights favour arbitrary classes: make every proposal score the four NOCS classes and
+    # "person" alike, so that the few detections kept hold classes to map and a class to drop
+    with torch.no_grad():
+        model.roi_heads.box_predictor.cls_score.weight.zero_()
+        model.roi_heads.box_predictor.cls_score.bias.zero_()
+        model.roi_heads.box_predictor.cls_score.bias[[1, *COCO_LABELS_OF_NOCS]] = 3.0
     color = np.random.default_rng(1).integers(0, 256, size=(72, 96, 3), dtype=np.uint8)
     det = as_detections(detector(color), color.shape[:2])
     image = torch.from_numpy(color).permute(2, 0, 1).float() / 255
     with torch.inference_mode():
         raw = detector.model([image])[0]
-    expected = detector.convert(raw, color.shape[:2])
-    assert [c for c in det.names] == list(expected.categories)
-    assert set(det.names) <= set(COCO_TO_NOCS.values())
-    np.testing.assert_array_equal(det.masks, expected.masks)
+    labels, scores = raw["labels"].numpy(), raw["scores"].numpy()
+    assert (labels == 1).any()  # a person was detected, and must be dropped
+    nocs = {44: "bottle", 47: "mug", 51: "bowl", 73: "laptop"}
+    kept = [i for i, label in enumerate(labels) if label in nocs]
+    assert len(kept) > 0 and det.names == [nocs[labels[i]] for i in kept]
+    np.testing.assert_allclose(det.scores, scores[kept], rtol=1e-6)
+    np.testing.assert_array_equal(det.masks, raw["masks"][kept, 0].numpy() >= 0.5)
 
 
 def test_missing_extra_names_the_install_command():
