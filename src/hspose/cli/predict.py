@@ -121,8 +121,9 @@ def _validate(args):
             raise ValueError("--out is required (the output JSON)")
         if args.track:
             raise ValueError("--track smooths over a stream: use it with --stream or --realsense")
-    if args.realsense and args.intrinsics:
-        raise ValueError("--realsense reads the intrinsics from the device; drop --intrinsics")
+    if args.realsense and (args.intrinsics or args.depth_scale is not None):
+        raise ValueError("--realsense reads the intrinsics and the depth scale from the device; drop "
+                         "--intrinsics / --depth-scale")
     if args.record and not args.realsense:
         raise ValueError("--record goes with --realsense")
     if args.min_score is not None and not 0.0 <= args.min_score <= 1.0:

@@ -9,8 +9,9 @@ Folder layouts (frames in natural name order: ``2.png`` before ``10.png``):
   what ``hspose predict --realsense --record DIR`` writes;
 * ``DIR/color/<frame>.png`` (or ``.jpg``) and ``DIR/depth/<frame>.png``.
 
-``DIR/intrinsics.json`` ({fx, fy, cx, cy}, optional ``depth_scale``, depth units per metre), when
-present, gives the camera; otherwise the ``--intrinsics`` of the command line.
+The camera: ``--intrinsics`` / ``--depth-scale`` of the command line when given, else
+``DIR/intrinsics.json`` ({fx, fy, cx, cy}, optional ``depth_scale`` in depth units per metre),
+else (depth scale only) millimetres.
 """
 
 from __future__ import annotations
@@ -84,20 +85,27 @@ def folder_pairs(folder) -> list[tuple[str, Path, Path]]:
 
 
 def folder_camera(folder, K=None, depth_scale: float | None = None) -> tuple[np.ndarray, float]:
-    """K and depth units per metre of a folder: its intrinsics.json, else the given ones."""
+    """K and depth units per metre of a folder: the given ones first, else its intrinsics.json
+    (``depth_scale`` key optional), else 1000 (millimetres)."""
     path = Path(folder) / "intrinsics.json"
-    scale = depth_scale
-    if path.is_file():
-        K = Intrinsics.from_json(path).as_matrix()
-        data = json.loads(path.read_text())
-        if scale is None and isinstance(data, dict) and "depth_scale" in data:
-            try:
-                scale = float(data["depth_scale"])
-            except (TypeError, ValueError):
-                raise ValueError(f"{path}: key 'depth_scale' must be a number, got {data['depth_scale']!r}") from None
+    data = {}
+    if path.is_file() and (K is None or depth_scale is None):
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: not valid JSON ({error})") from None
+        if K is None:
+            K = Intrinsics.from_json(path).as_matrix()
     if K is None:
         raise ValueError(f"--stream {folder}: no intrinsics.json in the folder; give --intrinsics")
-    return np.asarray(K, np.float64), 1000.0 if scale is None else scale
+    if depth_scale is None and isinstance(data, dict) and "depth_scale" in data:
+        try:
+            depth_scale = float(data["depth_scale"])
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: key 'depth_scale' must be a number, got {data['depth_scale']!r}") from None
+        if not depth_scale > 0:
+            raise ValueError(f"{path}: key 'depth_scale' must be positive, got {depth_scale}")
+    return np.asarray(K, np.float64), 1000.0 if depth_scale is None else float(depth_scale)
 
 
 def folder_frames(folder, K=None, depth_scale: float | None = None) -> Iterator[Frame | BadFrame]:
