@@ -34,5 +34,5 @@ def require(module: str, extra: str, feature: str) -> ModuleType:
     except (ImportError, OSError, RuntimeError) as error:
         failure = error
     raise MissingExtra(f"{feature} needs {package}, which is installed but does not load "
-                       f"({type(failure).__name__}: {failure}); reinstall it to match your torch: "
-                       f"pip install 'hspose[{extra}]'")
+                       f"({type(failure).__name__}: {failure}); install the build made for your torch, from "
+                       f"the same wheel index as torch (pip install 'hspose[{extra}]' pins the versions)")

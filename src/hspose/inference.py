@@ -12,7 +12,9 @@ The preprocessing is the evaluation one (:func:`hspose.data.preprocess.frame_obj
 the randomness is that of evaluation frame ``frame_index``: point sampling draws from
 ``numpy.random.default_rng([seed, frame_index])`` (as :class:`~hspose.data.datasets.EvalDataset`)
 and the two pooling keep-sets from :func:`frame_generator` ``(seed, frame_index)``, so a call
-repeats exactly and matches evaluating the same frame. All objects of a frame share one forward
+repeats exactly and matches evaluating the same frame (the evaluation counts its minimum of points
+on the crop, this estimator on the mask: a frame with an object the two rules judge differently
+draws differently after it). All objects of a frame share one forward
 (and, as in the official batched evaluation, one pair of keep-sets).
 
 The same estimator runs an exported ONNX graph (:meth:`PoseEstimator.from_onnx`, see
