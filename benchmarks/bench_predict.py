@@ -109,6 +109,19 @@ def measure_camera_path(estimator, depth, masks, categories, repeats, detector_r
             for key in parts:
                 parts[key].append(timings[key])
         rows[name] = {k: 1000 * statistics.median(v) for k, v in parts.items()}
+    for name, detector in detectors.items():
+        if name.startswith("maskrcnn"):
+            # The backbone alone (plain convolutions, no torchvision op): a lower bound of the detector.
+            image = torch.from_numpy(color).permute(2, 0, 1).float() / 255
+            with torch.inference_mode():
+                images, _ = detector.model.transform([image])
+                times = []
+                for _ in range(detector_repeats):
+                    tic = time.perf_counter()
+                    detector.model.backbone(images.tensors)
+                    times.append(time.perf_counter() - tic)
+            print(f"{name} backbone alone (ResNet-50 FPN at {tuple(images.tensors.shape[-2:])}): "
+                  f"{1000 * statistics.median(times):.0f} ms")
     return rows
 
 

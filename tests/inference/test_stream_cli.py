@@ -241,3 +241,21 @@ def test_realsense_without_pyrealsense2_gives_the_install_hint(setup, caplog, mo
     assert main(["predict", "--realsense", "--detector", f"{root / 'stub_detector.py'}:detect", "--checkpoint",
                  str(checkpoint)]) == 2
     assert "pip install 'hspose[camera]'" in caplog.records[-1].getMessage()
+
+
+def test_depth_dir_with_a_detector_on_the_colour_folder(setup, tmp_path):
+    root, checkpoint, frames = setup
+    depth_dir, color_dir = tmp_path / "depth", tmp_path / "color"
+    depth_dir.mkdir()
+    color_dir.mkdir()
+    for step in (0, 1):
+        (depth_dir / f"{step}.png").write_bytes((frames / f"{step}_depth.png").read_bytes())
+        (color_dir / f"{step}_color.png").write_bytes((frames / f"{step}_color.png").read_bytes())
+    out = tmp_path / "all.json"
+    assert main(["predict", "--depth-dir", str(depth_dir), "--color", str(color_dir), "--intrinsics", "real275",
+                 "--detector", f"{root / 'stub_detector.py'}:detect", "--checkpoint", str(checkpoint),
+                 "--out", str(out), "--viz", str(tmp_path / "viz")]) == 0
+    data = json.loads(out.read_text())
+    assert [f["frame"] for f in data["frames"]] == ["0", "1"] and data["failed"] == []
+    assert all([o["score"] for o in f["objects"]] == SCORES for f in data["frames"])
+    assert sorted(p.name for p in (tmp_path / "viz").iterdir()) == ["0.png", "1.png"]
