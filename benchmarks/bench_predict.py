@@ -1,18 +1,28 @@
 """End-to-end latency of PoseEstimator.estimate (depth + 5 masks at 640x480 → poses) and its parts,
-PyTorch eager vs ONNX Runtime, CPU, 2 threads, side by side in one run.
+PyTorch eager vs ONNX Runtime, CPU, 2 threads, side by side in one run; then the per-frame parts of
+the camera path (``hspose predict --stream``: detector, preprocessing, network).
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_predict.py [--preset D0] [--repeats 10]
 
 Parts: preprocessing (checks, crops, back-projection, sampling), network (the forward, pose
 assembly included, as it is inside both graphs) and assembly (outputs → ObjectPose list).
+Camera path: :func:`hspose.stream.predict_frame` on a 640x480 colour + depth frame, with
+torchvision's COCO Mask R-CNN (``maskrcnn-coco``; random weights, no download: its latency does not
+depend on the weights beyond the number of final detections), and with a detector that returns
+fixed masks (the detector's cost is then only the output checks). Where the torchvision wheel's
+compiled ops do not load (the PyPI wheel on torch+cpu), the tests' shim
+(``tests/detect/torchvision_cpu_shim.py``: NMS and RoIAlign in plain PyTorch) stands in for them
+and the row says so: an upper bound on what compiled ops take.
 Weights are random (latency does not depend on them).
 """
 
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -60,17 +70,62 @@ def measure(estimator, depth, masks, categories, repeats):
     return {k: 1000 * statistics.median(v) for k, v in rows.items()}
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="D0")
-    parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    model = HSPose(HSPoseConfig.preset(args.preset)).eval()
-    depth, masks = box_scene()
-    categories = ["bottle", "bowl", "camera", "can", "mug"]
+def measure_camera_path(estimator, depth, masks, categories, repeats, detector_repeats):
+    """Median ms per frame of detector / preprocess / network through hspose.stream.predict_frame."""
+    from hspose.detect import Detections
+    from hspose.detect.maskrcnn import MaskRCNNDetector
+    from hspose.extras import MissingExtra
+    from hspose.stream import Frame, predict_frame
+
+    color = np.zeros((*depth.shape, 3), np.uint8)
+    for i, mask in enumerate(masks):
+        color[mask] = (60 + 40 * i, 200 - 30 * i, 90)
+    frame = Frame("bench", color, depth, REAL275.as_matrix(), 1000.0)
+    detectors = {"fixed masks": lambda image: Detections(masks, categories, np.full(len(masks), 0.9))}
+    name = "maskrcnn-coco"
+    try:
+        import torchvision  # noqa: F401
+    except RuntimeError:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "detect"))
+        import torchvision_cpu_shim
+
+        torchvision_cpu_shim.install()
+        name = "maskrcnn-coco*"
+        print("* torchvision's compiled ops do not load here: NMS and RoIAlign run in plain PyTorch "
+              "(tests/detect/torchvision_cpu_shim.py), an upper bound")
+    except ImportError:
+        pass
+    try:
+        torch.manual_seed(0)
+        detectors[name] = MaskRCNNDetector(weights=None, score_threshold=0.0)
+    except MissingExtra as error:
+        print(f"maskrcnn-coco not measured: {error}")
+    rows = {}
+    for name, detector in detectors.items():
+        predict_frame(frame, detector, estimator, 0)  # warm-up
+        parts = {"detector": [], "preprocess": [], "network": []}
+        for index in range(repeats if name == "fixed masks" else detector_repeats):
+            _, _, timings = predict_frame(frame, detector, estimator, index)
+            for key in parts:
+                parts[key].append(timings[key])
+        rows[name] = {k: 1000 * statistics.median(v) for k, v in parts.items()}
+    for name, detector in detectors.items():
+        if name.startswith("maskrcnn"):
+            # The backbone alone (plain convolutions, no torchvision op): a lower bound of the detector.
+            image = torch.from_numpy(color).permute(2, 0, 1).float() / 255
+            with torch.inference_mode():
+                images, _ = detector.model.transform([image])
+                times = []
+                for _ in range(detector_repeats):
+                    tic = time.perf_counter()
+                    detector.model.backbone(images.tensors)
+                    times.append(time.perf_counter() - tic)
+            print(f"{name} backbone alone (ResNet-50 FPN at {tuple(images.tensors.shape[-2:])}): "
+                  f"{1000 * statistics.median(times):.0f} ms")
+    return rows
+
+
+def runtime_table(model, depth, masks, categories, args):
     with tempfile.TemporaryDirectory() as tmp:
         tic = time.perf_counter()
         report = export_onnx(model, os.path.join(tmp, "model.onnx"), check_batches=(1, 5))
@@ -85,6 +140,32 @@ def main():
     for key in ("preprocess", "network", "assembly", "end-to-end"):
         a, b = results["PyTorch"][key], results["ONNX Runtime"][key]
         print(f"{key:<14}{a:14.2f}{b:14.2f}{b / a:14.2f}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="D0")
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--detector-repeats", type=int, default=3, help="frames timed with Mask R-CNN")
+    parser.add_argument("--camera-only", action="store_true", help="skip the PyTorch vs ONNX Runtime table")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = HSPose(HSPoseConfig.preset(args.preset)).eval()
+    depth, masks = box_scene()
+    categories = ["bottle", "bowl", "camera", "can", "mug"]
+    if not args.camera_only:
+        runtime_table(model, depth, masks, categories, args)
+    camera = measure_camera_path(PoseEstimator.from_model(model), depth, masks, categories, args.repeats,
+                                 args.detector_repeats)
+    print(f"\ncamera path (hspose.stream.predict_frame, PyTorch), ms per frame, median of {args.repeats} "
+          f"({args.detector_repeats} with Mask R-CNN)")
+    print(f"{'detector':<14}{'detector':>12}{'preprocess':>12}{'network':>12}{'frames/s':>10}")
+    for name, row in camera.items():
+        total = sum(row.values())
+        print(f"{name:<14}{row['detector']:12.2f}{row['preprocess']:12.2f}{row['network']:12.2f}"
+              f"{1000 / total:10.2f}")
 
 
 if __name__ == "__main__":
