@@ -1,11 +1,16 @@
-"""A literal re-implementation of the official inference forward, as the speed baseline.
+"""A literal re-implementation of the official forward (inference and training), as the speed baseline.
 
 It follows ../design/network.md §1 and §5 operation by operation, with the official cost
 structure: every kNN recomputed where the official code recomputes it (14 searches), the full
 (B, N, k, S·C) tensors materialised, all heads run at full resolution on the 1286-channel
-feature, BatchNorm on (B, C, N) transposes, and autograd left on (the official evaluation has
-no ``torch.no_grad()``). It reads the weights of an hspose model, so both compute the same
-function; ``benchmarks/bench_inference.py`` checks that before timing.
+feature, and BatchNorm on (B, C, N) transposes. Gradient mode is the caller's: the benchmarks run
+the inference baseline under ``torch.no_grad()`` as a user of the official code would (the
+official evaluation script itself leaves autograd on). :func:`official_train_forward` adds the
+three training-only branches (``conv1d_block``, ``recon_head``, ``face_head``) at full
+resolution, as the official ``FaceRecon`` runs them in training, and returns a
+:class:`hspose.structures.PoseOutput`, so the same criterion and backward apply to both.
+It reads the weights of an hspose model, so both compute the same function;
+``benchmarks/bench_inference.py`` and ``bench_train.py`` check that before timing.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from hspose.model.hspose import HSPose
+from hspose.structures import AuxOutput, PoseOutput
 
 
 def _knn(x, k):
@@ -104,8 +110,8 @@ def _head(head, x):  # x (B, C, N)
     return _conv1d(head.conv4, head.dropout(x)).squeeze(2)
 
 
-def official_forward(model: HSPose, points, category, generator):
-    """Pose outputs (axis_y, axis_x, conf_y, conf_x, translation, size, rotation) the official way."""
+def _official_features(model: HSPose, points, category, generator):
+    """The official encoder and feature concatenation: (feat (B, 1286, N), f_global (B, 512), centred, centroid)."""
     cfg = model.config
     enc = model.encoder
     red, rf, ctx = cfg.support_reduction, cfg.receptive_field, cfg.context
@@ -129,6 +135,10 @@ def official_forward(model: HSPose, points, category, generator):
     one_hot = torch.zeros(points.shape[0], cfg.num_categories).scatter_(1, category.view(-1, 1), 1)
     one_hot = one_hot.unsqueeze(1).repeat(1, points.shape[1], 1)
     feat = torch.cat([fm0, fm1, up2, up3, up4, one_hot], dim=2).transpose(1, 2)
+    return feat, fm4.max(dim=1)[0], v, centroid
+
+
+def _pose(model: HSPose, feat, v, centroid, category):
     green = _head(model.rot_y_head, feat)
     red_out = _head(model.rot_x_head, feat)
     ts = _head(model.ts_head, torch.cat([feat, v.transpose(1, 2)], dim=1))
@@ -140,7 +150,46 @@ def official_forward(model: HSPose, points, category, generator):
     conf_x_eff = torch.where(model.symmetric[category], torch.zeros_like(conf_x), conf_x)
     rotation = _assemble(axis_y, axis_x, conf_y, conf_x_eff)
     return dict(axis_y=axis_y, axis_x=axis_x, conf_y=conf_y, conf_x=conf_x, translation=translation, size=size,
-                rotation=rotation)
+                size_residual=ts[:, 3:], rotation=rotation)
+
+
+def official_forward(model: HSPose, points, category, generator):
+    """Pose outputs (axis_y, axis_x, conf_y, conf_x, translation, size, rotation) the official way."""
+    feat, _, v, centroid = _official_features(model, points, category, generator)
+    return _pose(model, feat, v, centroid, category)
+
+
+def _conv_bn_relu(linear, bn, x):  # x (B, C, N)
+    return F.relu(bn(_conv1d(linear, x)))
+
+
+def official_train_forward(model: HSPose, points, category, generator) -> PoseOutput:
+    """The official training forward (``FaceRecon`` with its training heads, ``PoseNet9D``) as a PoseOutput."""
+    feat, f_global, v, centroid = _official_features(model, points, category, generator)
+    pose = _pose(model, feat, v, centroid, category)
+    mlp = model.point_mlp
+    x = feat
+    for linear, norm in zip(mlp.linears, mlp.norms):
+        x = _conv_bn_relu(linear, norm, x)  # conv1d_block: 1286 → 512 → 512 → 256
+    recon = model.recon_head
+    recon_out = _conv1d(recon.out, _conv_bn_relu(recon.mlp.linears[0], recon.mlp.norms[0], x))
+    recon_out = recon_out.transpose(1, 2) + centroid
+    face = model.box_face_head
+    n = points.shape[1]
+    face_in = torch.cat([f_global.unsqueeze(2).repeat(1, 1, n), x, v.transpose(1, 2)], dim=1)  # 771 channels
+    for linear, norm in zip(face.mlp.linears, face.mlp.norms):
+        face_in = _conv_bn_relu(linear, norm, face_in)
+    face_out = _conv1d(face.out, face_in).transpose(1, 2)  # (B, N, 30)
+    b = points.shape[0]
+    aux = AuxOutput(
+        recon=recon_out,
+        face_normal=F.normalize(face_out[..., :18].reshape(b, n, 6, 3), dim=-1, eps=1e-12),
+        face_distance=face_out[..., 18:24],
+        face_confidence=torch.sigmoid(face_out[..., 24:30]),
+    )
+    return PoseOutput(axis_y=pose["axis_y"], axis_x=pose["axis_x"], conf_y=pose["conf_y"], conf_x=pose["conf_x"],
+                      translation=pose["translation"], size_residual=pose["size_residual"], size=pose["size"],
+                      rotation=pose["rotation"], aux=aux)
 
 
 def _rodrigues(axis, angle):

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hspose.ops.graph import neighbor_directions
+from hspose.ops.sparse_max import kernel_response_max
 
 __all__ = ["graph_conv_response", "GraphConv3d", "SurfaceConv3d", "SUPPORT_REDUCTIONS"]
 
@@ -49,6 +50,13 @@ def graph_conv_response(
     b, n, k, _ = directions.shape
     sc = kernel_directions.shape[1]
     c = sc // num_supports
+    needs_grad = torch.is_grad_enabled() and (
+        kernel_directions.requires_grad or (support_features is not None and support_features.requires_grad))
+    if needs_grad and not directions.requires_grad and not torch.compiler.is_exporting():
+        # Training: keep only the winning neighbour per output, never the (B, N, k, S·C) product.
+        response = kernel_response_max(directions, kernel_directions, neighbors, support_features)
+        response = response.view(b, n, num_supports, c)
+        return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
     rows_per_chunk = max(1, _CHUNK_FLOATS // (k * sc))
     flat_dirs = directions.reshape(b * n, k, 3)
     if support_features is not None:

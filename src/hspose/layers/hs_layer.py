@@ -12,6 +12,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from hspose.layers.graph_conv import GraphConv3d, SurfaceConv3d
+from hspose.layers.split_linear import SplitLinear
 from hspose.ops.graph import neighborhood_max
 
 __all__ = ["CONTEXTS", "global_context", "GlobalContext", "HSLayer", "HSSurfaceLayer"]
@@ -46,13 +47,12 @@ class GlobalContext(nn.Module):
             raise ValueError(f"context must be one of {CONTEXTS[1:]}, got {mode!r}")
         self.mode = mode
         self.channels = channels
-        self.linear = nn.Linear(2 * channels, channels, bias=False)
+        self.linear = SplitLinear((channels, channels), channels, bias=False)
 
     def forward(self, features: Tensor, neighbors: Tensor | None = None) -> Tensor:
-        glob = global_context(features, self.mode, neighbors)
-        # W [g, glob] = W_g g + W_glob glob: the global half is one (B, 1, C) product, broadcast.
-        w_local, w_global = self.linear.weight[:, : self.channels], self.linear.weight[:, self.channels:]
-        return features + features @ w_local.T + glob @ w_global.T
+        # W [g, glob]: the global half is the same for every point, one product per object.
+        glob = global_context(features, self.mode, neighbors).squeeze(1)
+        return features + self.linear([features, glob])
 
 
 class _HSBase(nn.Module):

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from hspose.layers.hs_layer import HSLayer, HSSurfaceLayer
 from hspose.layers.pooling import GraphMaxPool
+from hspose.layers.split_linear import Upsampled
 from hspose.ops.graph import upsample_nearest
 from hspose.ops.knn import knn_indices, nearest_index
 
@@ -43,6 +44,12 @@ class EncoderFeatures(NamedTuple):
     upsample1: Tensor   # (B, N) index of each input point's nearest point among the N1
     upsample2: Tensor   # (B, N) … among the N2
     global_feature: Tensor  # (B, 512) max of f4 over points
+
+    def parts(self) -> list:
+        """The 1280 channels as SplitLinear parts in the official order: f0, f1 per point, f2, f3
+        upsampled through ``upsample1``, f4 through ``upsample2`` (never copied to N points)."""
+        return [self.f0, self.f1, Upsampled(self.f2, self.upsample1), Upsampled(self.f3, self.upsample1),
+                Upsampled(self.f4, self.upsample2)]
 
     def per_point(self) -> Tensor:
         """(B, N, 1280) concatenation in the official order."""
@@ -94,6 +101,10 @@ class HSEncoder(nn.Module):
     @property
     def out_channels(self) -> int:
         return sum(self.channels)
+
+    def part_channels(self) -> tuple[int, ...]:
+        """Channels of :meth:`EncoderFeatures.parts`, in order."""
+        return self.channels
 
     def level_sizes(self, num_points: int) -> tuple[int, int, int]:
         n1 = num_points // self.pool1.rate

@@ -1,11 +1,18 @@
 """Heads: features → quantities (HS-Pose Fig. 2, right; GPV-Pose's three branches).
 
-All heads are per-point linear stacks (the official 1×1 Conv1d) on channel-last features.
+All heads are per-point linear stacks (the official 1×1 Conv1d) on channel-last features. Each
+head's first layer is a :class:`~hspose.layers.split_linear.SplitLinear`: it takes its input as
+the list of parts the official code concatenates (per-point features, upsampled coarse features,
+per-object vectors), each at its own resolution, or as the concatenated tensor itself.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from torch import Tensor, nn
+
+from hspose.layers.split_linear import Part, SplitLinear
 
 __all__ = ["PooledRegressionHead", "ReconstructionHead", "BoxFaceHead", "PointMLP"]
 
@@ -21,12 +28,12 @@ class PooledRegressionHead(nn.Module):
     axis components) and the translation + size-residual head (out = 6).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, hidden: tuple[int, int, int] = (1024, 256, 256),
+    def __init__(self, in_parts: Sequence[int], out_channels: int, hidden: tuple[int, int, int] = (1024, 256, 256),
                  dropout: float = 0.2):
         super().__init__()
         h1, h2, h3 = hidden
-        self.in_channels = in_channels
-        self.conv1 = nn.Linear(in_channels, h1)
+        self.conv1 = SplitLinear(in_parts, h1)
+        self.in_channels = self.conv1.in_features
         self.conv2 = nn.Linear(h1, h2)
         self.conv3 = nn.Linear(h2, h3)
         self.conv4 = nn.Linear(h3, out_channels)
@@ -35,34 +42,25 @@ class PooledRegressionHead(nn.Module):
         self.bn3 = nn.BatchNorm1d(h3)
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, features: Tensor) -> Tensor:
-        """(B, N, in) → (B, out)."""
-        return self.forward_hidden(self.conv1(features))
-
-    def forward_hidden(self, hidden: Tensor) -> Tensor:
-        """The head after its first linear layer: (B, N, 1024) pre-BN activations → (B, out).
-
-        Split out so the model can compute every head's first layer in one factorised product.
-        """
-        x = _bn_relu(self.bn2, self.conv2(_bn_relu(self.bn1, hidden))).amax(dim=1)
+    def forward(self, features: Tensor | Sequence[Part]) -> Tensor:
+        """(B, N, in), or its parts (see SplitLinear) → (B, out)."""
+        x = _bn_relu(self.bn2, self.conv2(_bn_relu(self.bn1, self.conv1(features)))).amax(dim=1)
         x = self.bn3(self.conv3(x)).relu()
         return self.conv4(self.dropout(x))
 
 
 class PointMLP(nn.Module):
-    """Per-point Linear → BN → ReLU stack (the official ``conv1d_block``)."""
+    """Per-point Linear → BN → ReLU stack (the official ``conv1d_block``); the first layer takes parts."""
 
-    def __init__(self, in_channels: int, widths: tuple[int, ...]):
+    def __init__(self, in_parts: Sequence[int] | int, widths: tuple[int, ...]):
         super().__init__()
-        dims = (in_channels, *widths)
-        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        in_parts = (in_parts,) if isinstance(in_parts, int) else tuple(in_parts)
+        first = SplitLinear(in_parts, widths[0])
+        self.linears = nn.ModuleList([first, *(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))])
         self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.forward_hidden(self.linears[0](x))
-
-    def forward_hidden(self, hidden: Tensor) -> Tensor:
-        x = _bn_relu(self.norms[0], hidden)
+    def forward(self, x: Tensor | Sequence[Part]) -> Tensor:
+        x = _bn_relu(self.norms[0], self.linears[0](x))
         for linear, norm in zip(self.linears[1:], self.norms[1:]):
             x = _bn_relu(norm, linear(x))
         return x
@@ -92,14 +90,12 @@ class BoxFaceHead(nn.Module):
         super().__init__()
         self.global_channels = global_channels
         self.point_channels = point_channels
-        self.mlp = PointMLP(global_channels + point_channels + 3, hidden)
+        self.mlp = PointMLP((global_channels, point_channels, 3), hidden)
         self.out = nn.Linear(hidden[-1], 30)
 
     def forward(self, global_feature: Tensor, point_features: Tensor, centred_points: Tensor) -> Tensor:
-        """(B, 512), (B, N, 256), (B, N, 3) → (B, N, 30)."""
-        w = self.mlp.linears[0].weight
-        g, p = self.global_channels, self.point_channels
-        # The global feature is the same for every point: one (B, 1, 512) product, broadcast.
-        hidden = (point_features @ w[:, g:g + p].T + centred_points @ w[:, g + p:].T
-                  + (global_feature @ w[:, :g].T + self.mlp.linears[0].bias).unsqueeze(1))
-        return self.out(self.mlp.forward_hidden(hidden))
+        """(B, 512), (B, N, 256), (B, N, 3) → (B, N, 30).
+
+        The global feature is the same for every point: SplitLinear multiplies it once per object.
+        """
+        return self.out(self.mlp([global_feature, point_features, centred_points]))

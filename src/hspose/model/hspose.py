@@ -20,9 +20,9 @@ from torch import Tensor, nn
 
 from hspose.categories import NUM_CATEGORIES, SYMMETRIC_AT_TEST, mean_size_table
 from hspose.geometry.rotation import orthogonalize_axes, rotation_from_axes
-from hspose.model.encoder import EncoderFeatures, HSEncoder
+from hspose.model.encoder import HSEncoder
 from hspose.model.heads import BoxFaceHead, PointMLP, PooledRegressionHead, ReconstructionHead
-from hspose.ops.graph import cloud_centroid, upsample_nearest
+from hspose.ops.graph import cloud_centroid
 from hspose.structures import AuxOutput, PoseOutput
 
 __all__ = ["HSPoseConfig", "HSPose", "PRESETS", "assemble_rotation"]
@@ -108,11 +108,13 @@ class HSPose(nn.Module):
             receptive_field=config.receptive_field, context=config.context,
             pool_rate=config.pool_rate, pool_neighbors=config.pool_neighbors,
         )
-        feat = config.feature_channels
+        # The heads read [encoder parts, one-hot] (+ centred xyz for ts), each part at its own
+        # resolution (EncoderFeatures.parts owns the order).
+        feat = (*self.encoder.part_channels(), config.num_categories)
         head = dict(hidden=config.head_hidden, dropout=config.head_dropout)
         self.rot_y_head = PooledRegressionHead(feat, 4, **head)
         self.rot_x_head = PooledRegressionHead(feat, 4, **head)
-        self.ts_head = PooledRegressionHead(feat + 3, 6, **head)
+        self.ts_head = PooledRegressionHead((*feat, 3), 6, **head)
         # Start near the prior "centre = centroid of the cloud, size = category mean": residuals
         # begin at ~mm instead of ±0.3 m. Ranger's gradient centralisation removes the
         # uniform-shift direction of a layer fed by ReLU outputs, so a random initial offset
@@ -157,31 +159,6 @@ class HSPose(nn.Module):
             raise ValueError("training needs a batch of at least 2 (BatchNorm after the point max)")
 
     # ------------------------------------------------------------------ features
-    def _first_layer(self, enc: EncoderFeatures, category: Tensor, centred: Tensor,
-                     layers: list[nn.Linear], xyz_layer: int | None) -> list[Tensor]:
-        """First linear layer of several consumers of [feat, one-hot] in one factorised product.
-
-        A linear map commutes with the 1-NN copy, so the parts of the 1286-channel feature that are
-        upsampled copies (f2, f3 from N/4 points, f4 from N/16) are multiplied at their own
-        resolution and gathered afterwards: the same numbers for about a third of the work.
-        ``xyz_layer`` names the consumer that also reads the centred coordinates (the ts head).
-        """
-        c0, c1, c2, c3, c4 = self.config.encoder_channels
-        enc_channels = c0 + c1 + c2 + c3 + c4
-        weight = torch.cat([layer.weight[:, : enc_channels + self.config.num_categories] for layer in layers])
-        bias = torch.cat([layer.bias for layer in layers])
-        a, b = c0 + c1, c0 + c1 + c2 + c3
-        hidden = torch.cat([enc.f0, enc.f1], -1) @ weight[:, :a].T
-        hidden = hidden + upsample_nearest(torch.cat([enc.f2, enc.f3], -1) @ weight[:, a:b].T, enc.upsample1)
-        hidden = hidden + upsample_nearest(enc.f4 @ weight[:, b:enc_channels].T, enc.upsample2)
-        one_hot_columns = weight[:, enc_channels:].T[category]  # (B, out): W·one_hot is a column pick
-        hidden = hidden + (one_hot_columns + bias).unsqueeze(1)
-        outputs = list(hidden.split([layer.out_features for layer in layers], dim=-1))
-        if xyz_layer is not None:
-            xyz_weight = layers[xyz_layer].weight[:, enc_channels + self.config.num_categories:]
-            outputs[xyz_layer] = outputs[xyz_layer] + centred @ xyz_weight.T
-        return outputs
-
     def point_features(self, points: Tensor, category: Tensor, generator: torch.Generator | None = None,
                        neighbors: Mapping[str, Tensor] | None = None) -> Tensor:
         """(B, N, 1286) per-point feature fed to the heads (for inspection and parity checks)."""
@@ -214,15 +191,12 @@ class HSPose(nn.Module):
         centred = points - centroid
         enc = self.encoder(centred, generator, neighbors)
         with_aux = self.training or return_aux
+        # [feat, one-hot]: the one-hot is per object, so its product is a column pick per sample.
+        parts = [*enc.parts(), F.one_hot(category, self.config.num_categories).to(points.dtype)]
 
-        layers = [self.rot_y_head.conv1, self.rot_x_head.conv1, self.ts_head.conv1]
-        if with_aux:
-            layers.append(self.point_mlp.linears[0])
-        hidden = self._first_layer(enc, category, centred, layers, xyz_layer=2)
-
-        rot_y = self.rot_y_head.forward_hidden(hidden[0])
-        rot_x = self.rot_x_head.forward_hidden(hidden[1])
-        ts = self.ts_head.forward_hidden(hidden[2])
+        rot_y = self.rot_y_head(parts)
+        rot_x = self.rot_x_head(parts)
+        ts = self.ts_head([*parts, centred])
         # The official normalisation carries +1e-6, so the axes are unit only to O(1e-6).
         axis_y = rot_y[:, 1:4] / (rot_y[:, 1:4].norm(dim=-1, keepdim=True) + 1e-6)
         axis_x = rot_x[:, 1:4] / (rot_x[:, 1:4].norm(dim=-1, keepdim=True) + 1e-6)
@@ -235,7 +209,7 @@ class HSPose(nn.Module):
 
         aux = None
         if with_aux:
-            point = self.point_mlp.forward_hidden(hidden[3])
+            point = self.point_mlp(parts)
             recon = self.recon_head(point) + centroid
             face = self.box_face_head(enc.global_feature, point, centred)
             b, n, _ = face.shape

@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from hspose.ops.knn import knn_gather
+from hspose.ops.sparse_max import gather_max
 
 __all__ = ["cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool",
            "upsample_nearest"]
@@ -34,7 +35,12 @@ def neighbor_directions(points: Tensor, idx: Tensor) -> Tensor:
 
 
 def neighborhood_max(features: Tensor, idx: Tensor) -> Tensor:
-    """Channel-wise max over each point's neighbours: (B, M, C), (B, N, k) → (B, N, C)."""
+    """Channel-wise max over each point's neighbours: (B, M, C), (B, N, k) → (B, N, C).
+
+    With gradients it keeps only the winning neighbour per output (:func:`gather_max`).
+    """
+    if torch.is_grad_enabled() and features.requires_grad and not torch.compiler.is_exporting():
+        return gather_max(features, idx)
     return knn_gather(features, idx).amax(dim=2)
 
 
@@ -58,7 +64,29 @@ def graph_max_pool(points: Tensor, features: Tensor, neighbors: Tensor, keep: Te
     return points[:, keep], neighborhood_max(features, neighbors[:, keep])
 
 
+class _GatherRows(torch.autograd.Function):
+    """out = source[index] over flat rows; the backward sums rows back with one ``index_add_``
+    (autograd's ``index`` backward goes through a zero fill and an accumulating ``index_put_``,
+    ten times slower on CPU; ``index_add_`` adds the rows in index order, deterministically)."""
+
+    @staticmethod
+    def forward(ctx, source: Tensor, index: Tensor):
+        ctx.save_for_backward(index)
+        ctx.num_rows = source.shape[0]
+        return source.index_select(0, index)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (index,) = ctx.saved_tensors
+        out = grad.new_zeros(ctx.num_rows, *grad.shape[1:])
+        return out.index_add_(0, index, grad.contiguous()), None
+
+
 def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
     """Copy each fine point's nearest coarse feature: (B, M, C), (B, N) → (B, N, C)."""
-    batch = torch.arange(features.shape[0], device=features.device).unsqueeze(1)
-    return features[batch, nearest]
+    b, m, c = features.shape
+    if torch.compiler.is_exporting() or not (torch.is_grad_enabled() and features.requires_grad):
+        batch = torch.arange(b, device=features.device).unsqueeze(1)
+        return features[batch, nearest]
+    flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
+    return _GatherRows.apply(features.reshape(b * m, c), flat).view(b, nearest.shape[1], c)

@@ -1,0 +1,101 @@
+"""Shared timing, peak-memory, FLOP and GEMM-peak helpers of bench_train.py and bench_inference.py.
+
+Timings are the median of interleaved rounds (A, B, A, B, …) in one process, synchronised on a
+GPU; only ratios from one run mean anything on a shared machine. Peak memory on the CPU is the
+resident-set high-water mark of a fresh subprocess above its resident memory before the measured
+call; on a GPU it is ``torch.cuda.max_memory_allocated`` above the allocation before it.
+"""
+
+from __future__ import annotations
+
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+__all__ = ["synchronize", "interleaved_medians", "count_flops", "gemm_peak_gflops", "probe_peak_mb",
+           "rss_probe", "cuda_peak_mb"]
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def interleaved_medians(runners: dict[str, Callable[[], object]], rounds: int,
+                        device: torch.device) -> dict[str, float]:
+    """Median seconds per runner over ``rounds`` interleaved rounds (after one warm-up each)."""
+    for fn in runners.values():
+        fn()
+    synchronize(device)
+    times: dict[str, list[float]] = {name: [] for name in runners}
+    for _ in range(rounds):
+        for name, fn in runners.items():
+            synchronize(device)
+            start = time.perf_counter()
+            fn()
+            synchronize(device)
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
+def count_flops(fn: Callable[[], object]) -> int:
+    """Floating-point operations of the matrix products (mm, addmm, bmm, conv, …) in one call of ``fn``."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def gemm_peak_gflops(device: torch.device, size: int = 4096, repeats: int = 3) -> float:
+    """GFLOP/s of a large float32 ``torch.mm`` at the current thread count (the machine's GEMM peak)."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    torch.mm(a, b)
+    synchronize(device)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        synchronize(device)
+        best = min(best, time.perf_counter() - start)
+    return 2 * size ** 3 / best / 1e9
+
+
+def _status_kb(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key):
+                return int(line.split()[1])
+    raise RuntimeError(f"{key} not in /proc/self/status")
+
+
+def rss_probe(fn: Callable[[], object]) -> float:
+    """Peak resident MB of one ``fn()`` above the resident memory before it (call in a fresh process)."""
+    # Linux keeps the parent's RSS high-water mark across fork/exec: reset it (clear_refs 5),
+    # so the peak below is this process's own.
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = _status_kb("VmRSS:")
+    fn()
+    return (_status_kb("VmHWM:") - before) / 1024
+
+
+def cuda_peak_mb(fn: Callable[[], object], device: torch.device) -> float:
+    synchronize(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    before = torch.cuda.memory_allocated(device)
+    fn()
+    synchronize(device)
+    return (torch.cuda.max_memory_allocated(device) - before) / 2 ** 20
+
+
+def probe_peak_mb(script: str, args: list[str]) -> float:
+    """Run ``script --probe-memory …`` in a fresh interpreter; it prints the peak MB on its last line."""
+    out = subprocess.run([sys.executable, script, "--probe-memory", *args], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"memory probe failed: {out.stderr[-2000:]}")
+    return float(out.stdout.strip().splitlines()[-1])

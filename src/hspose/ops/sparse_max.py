@@ -1,0 +1,150 @@
+"""Gather-max operations with a lean backward: the graph-conv kernel response and neighbourhood max.
+
+Both reduce a gathered (rows, k, C) tensor by a max over the k neighbours. Autograd of the plain
+expression keeps the whole (B, N, k, C) product (1.2 GB per tensor for conv1 at batch 16, k = 20),
+and its backward rebuilds it several times (``eq`` masks, zero fills, ``index_put``). Only one of
+the k entries per output element receives gradient — the maximal one — so these Functions keep the
+index of that neighbour (one byte per output element) and the backward touches only the winners:
+a gather of the winning direction and support value, and one ``scatter_add_`` into the gathered
+rows. The forward runs in row chunks that stay in cache and never holds the whole product.
+
+Ties: the gradient goes to the first maximal neighbour, as in the official code (``max(dim)[0]``,
+whose backward routes to the returned index), where ``amax`` would split it evenly. Exact ties of
+a non-zero value need two neighbours with bit-identical products (duplicated points of tiled
+clouds); zero-valued ties receive no gradient in either convention.
+
+Deterministic: ``scatter_add_`` on CPU reduces each output column in one thread in index order.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["kernel_response_max", "gather_max"]
+
+# Floats per chunk of the (rows, k, C) product: small enough to stay in cache on CPU, large enough
+# that the Python loop costs nothing.
+CHUNK_FLOATS = 1 << 20
+
+
+def _rows_per_chunk(k: int, channels: int) -> int:
+    return max(1, CHUNK_FLOATS // (k * channels))
+
+
+def _flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
+    """(B, N, k) indices into per-cloud rows → (B·N, k) indices into the flattened (B·M) rows."""
+    b, n, k = neighbors.shape
+    offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * num_source
+    return (neighbors + offsets).reshape(b * n, k)
+
+
+def _winner_dtype(k: int) -> torch.dtype:
+    return torch.uint8 if k <= 255 else torch.int64
+
+
+class _KernelResponseMax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None):
+        rows, k, _ = directions.shape
+        sc = kernel.shape[1]
+        step = _rows_per_chunk(k, sc)
+        out = directions.new_empty(rows, sc)
+        winner = torch.empty(rows, sc, dtype=_winner_dtype(k), device=directions.device)
+        for start in range(0, rows, step):
+            stop = min(start + step, rows)
+            theta = torch.relu(directions[start:stop] @ kernel)  # (r, k, S·C)
+            if support is not None:
+                theta.mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
+            value, index = theta.max(dim=1)
+            out[start:stop] = value
+            winner[start:stop] = index
+        ctx.save_for_backward(directions, kernel, flat_neighbors, winner, support)
+        ctx.has_support = support is not None
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        directions, kernel, flat_neighbors, winner, support = ctx.saved_tensors
+        rows, k, _ = directions.shape
+        sc = kernel.shape[1]
+        step = _rows_per_chunk(k, 4 * sc)
+        grad_kernel = torch.zeros_like(kernel) if ctx.needs_input_grad[1] else None
+        want_support = ctx.has_support and ctx.needs_input_grad[3]
+        grad_support = torch.zeros_like(support) if want_support else None
+        grad_out = grad_out.contiguous()
+        for start in range(0, rows, step):
+            stop = min(start + step, rows)
+            j = winner[start:stop].long()  # (r, S·C) winning neighbour
+            d = directions[start:stop]
+            # The winning direction per output element, one coordinate at a time: (r, S·C) each.
+            dx, dy, dz = (d[..., c].gather(1, j) for c in range(3))
+            pre = dx * kernel[0] + dy * kernel[1] + dz * kernel[2]
+            g = grad_out[start:stop]
+            if ctx.has_support:
+                source = flat_neighbors[start:stop].gather(1, j)  # (r, S·C) winning source row
+                if want_support:
+                    grad_support.scatter_add_(0, source, g * torch.relu(pre))
+                g = g * support.gather(0, source)
+            if grad_kernel is not None:
+                g = g * (pre > 0)
+                grad_kernel[0] += (g * dx).sum(0)
+                grad_kernel[1] += (g * dy).sum(0)
+                grad_kernel[2] += (g * dz).sum(0)
+        return None, grad_kernel, None, grad_support
+
+
+def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
+                        support: Tensor | None = None) -> Tensor:
+    """max over neighbours j of relu(d_ij · kernel) [· support_j], with a winners-only backward.
+
+    Args:
+        directions: (B, N, k, 3) unit vectors to the neighbours; no gradient flows into them.
+        kernel: (3, S·C) normalised kernel directions.
+        neighbors: (B, N, k) indices into the rows of ``support`` (each cloud's own).
+        support: (B, N, S·C) neighbour support features, or None (the surface layer: all ones).
+    Returns:
+        (B, N, S·C), before the reduction over supports.
+    """
+    b, n, k, _ = directions.shape
+    if directions.requires_grad:
+        raise ValueError("kernel_response_max does not differentiate the neighbour directions")
+    flat_support = None if support is None else support.reshape(-1, support.shape[-1])
+    flat = _flat_rows(neighbors, n)
+    out = _KernelResponseMax.apply(directions.reshape(b * n, k, 3).contiguous(), kernel, flat, flat_support)
+    return out.view(b, n, -1)
+
+
+class _GatherMax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, features: Tensor, flat_neighbors: Tensor):
+        rows, k = flat_neighbors.shape
+        c = features.shape[1]
+        step = _rows_per_chunk(k, c)
+        out = features.new_empty(rows, c)
+        winner = torch.empty(rows, c, dtype=_winner_dtype(k), device=features.device)
+        for start in range(0, rows, step):
+            stop = min(start + step, rows)
+            gathered = features.index_select(0, flat_neighbors[start:stop].reshape(-1)).view(stop - start, k, c)
+            value, index = gathered.max(dim=1)
+            out[start:stop] = value
+            winner[start:stop] = index
+        ctx.save_for_backward(flat_neighbors, winner)
+        ctx.num_source = features.shape[0]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        flat_neighbors, winner = ctx.saved_tensors
+        source = flat_neighbors.gather(1, winner.long())  # (rows, C) winning source row
+        grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1])
+        grad.scatter_add_(0, source, grad_out.contiguous())
+        return grad, None
+
+
+def gather_max(features: Tensor, neighbors: Tensor) -> Tensor:
+    """Channel-wise max over each point's neighbours, (B, M, C), (B, N, k) → (B, N, C), lean backward."""
+    b, m, c = features.shape
+    n = neighbors.shape[1]
+    out = _GatherMax.apply(features.reshape(b * m, c), _flat_rows(neighbors, m))
+    return out.view(b, n, c)
