@@ -58,14 +58,18 @@ def test_surface_conv_matches_loops_and_hand_case():
 
 
 def test_chunked_response_equals_unchunked(monkeypatch):
-    import hspose.layers.graph_conv as gc
+    import hspose.ops.sparse_max as sparse_max
 
     layer = GraphConv3d(8, 4)
     points, features = torch.randn(3, 30, 3), torch.randn(3, 30, 8)
     idx = knn_indices(points, 5)
     full = layer(points, features, idx)
-    monkeypatch.setattr(gc, "_CHUNK_FLOATS", 200)  # forces many chunks
+    with torch.no_grad():
+        full_inference = layer(points, features, idx)
+    monkeypatch.setattr(sparse_max, "CHUNK_FLOATS", 200)  # forces many chunks
     torch.testing.assert_close(layer(points, features, idx), full, rtol=0, atol=0)
+    with torch.no_grad():
+        torch.testing.assert_close(layer(points, features, idx), full_inference, rtol=0, atol=0)
 
 
 def test_surface_conv_invariant_to_translation_and_scale():

@@ -18,15 +18,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hspose.ops.graph import neighbor_directions
+from hspose.ops.knn import knn_gather
 from hspose.ops.sparse_max import kernel_response_max
 
 __all__ = ["graph_conv_response", "GraphConv3d", "SurfaceConv3d", "SUPPORT_REDUCTIONS"]
 
 SUPPORT_REDUCTIONS = ("mean", "sum")
-
-# Floats per chunk of the (rows, k, S·C) response; small enough to stay in cache on CPU, large
-# enough that the Python loop costs nothing. The whole tensor is never materialised at inference.
-_CHUNK_FLOATS = 1 << 20
 
 
 def graph_conv_response(
@@ -48,42 +45,39 @@ def graph_conv_response(
         (B, N, C).
     """
     b, n, k, _ = directions.shape
-    sc = kernel_directions.shape[1]
-    c = sc // num_supports
-    needs_grad = torch.is_grad_enabled() and (
-        kernel_directions.requires_grad or (support_features is not None and support_features.requires_grad))
-    if needs_grad and not directions.requires_grad and not torch.compiler.is_exporting():
-        # Training: keep only the winning neighbour per output, never the (B, N, k, S·C) product.
+    c = kernel_directions.shape[1] // num_supports
+    if torch.compiler.is_exporting():
+        response = _response_by_neighbor(directions, kernel_directions, neighbors, support_features)
+    elif directions.requires_grad:
+        # Differentiating through the point positions: the plain expression, which autograd handles.
+        theta = torch.relu(directions @ kernel_directions)
+        if support_features is not None:
+            theta = theta * knn_gather(support_features, neighbors)
+        response = theta.amax(dim=2)
+    else:
+        # Row chunks in cache, and in training a winners-only backward (hspose.ops.sparse_max):
+        # the (B, N, k, S·C) product is never held.
         response = kernel_response_max(directions, kernel_directions, neighbors, support_features)
-        response = response.view(b, n, num_supports, c)
-        return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
-    rows_per_chunk = max(1, _CHUNK_FLOATS // (k * sc))
+    response = response.view(b, n, num_supports, c)
+    return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
+
+
+def _response_by_neighbor(directions: Tensor, kernel: Tensor, neighbors: Tensor, support: Tensor | None) -> Tensor:
+    """For export: row chunks would fix the batch size of the graph; a static loop over the k
+    neighbours with a running max gives the same numbers and never holds (B·N, k, S·C)."""
+    b, n, k, _ = directions.shape
     flat_dirs = directions.reshape(b * n, k, 3)
-    if support_features is not None:
-        # Flat row indices so that one gather serves every chunk.
+    if support is not None:
         offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * n
         flat_neighbors = (neighbors + offsets).reshape(b * n, k)
-        flat_support = support_features.reshape(b * n, sc)
-    if torch.compiler.is_exporting():
-        # Row chunks would fix the batch size of an exported graph; a static loop over the k
-        # neighbours with a running max gives the same numbers and never holds (B·N, k, S·C).
-        response = None
-        for j in range(k):
-            theta = torch.relu(flat_dirs[:, j] @ kernel_directions)  # (B·N, S·C)
-            if support_features is not None:
-                theta = theta * flat_support[flat_neighbors[:, j]]
-            response = theta if response is None else torch.maximum(response, theta)
-        response = response.view(b, n, num_supports, c)
-        return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
-    out = []
-    for start in range(0, b * n, rows_per_chunk):
-        stop = start + rows_per_chunk
-        theta = torch.relu(flat_dirs[start:stop] @ kernel_directions)  # (r, k, S·C)
-        if support_features is not None:
-            theta = theta * flat_support[flat_neighbors[start:stop]]
-        out.append(theta.amax(dim=1))
-    response = torch.cat(out, dim=0).view(b, n, num_supports, c)
-    return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
+        flat_support = support.reshape(b * n, -1)
+    response = None
+    for j in range(k):
+        theta = torch.relu(flat_dirs[:, j] @ kernel)  # (B·N, S·C)
+        if support is not None:
+            theta = theta * flat_support[flat_neighbors[:, j]]
+        response = theta if response is None else torch.maximum(response, theta)
+    return response.view(b, n, -1)
 
 
 def _check_reduction(reduction: str) -> str:

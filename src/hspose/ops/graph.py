@@ -37,11 +37,11 @@ def neighbor_directions(points: Tensor, idx: Tensor) -> Tensor:
 def neighborhood_max(features: Tensor, idx: Tensor) -> Tensor:
     """Channel-wise max over each point's neighbours: (B, M, C), (B, N, k) → (B, N, C).
 
-    With gradients it keeps only the winning neighbour per output (:func:`gather_max`).
+    Row chunks in cache; with gradients only the winning neighbour per output is kept (:func:`gather_max`).
     """
-    if torch.is_grad_enabled() and features.requires_grad and not torch.compiler.is_exporting():
-        return gather_max(features, idx)
-    return knn_gather(features, idx).amax(dim=2)
+    if torch.compiler.is_exporting():
+        return knn_gather(features, idx).amax(dim=2)
+    return gather_max(features, idx)
 
 
 def random_subsample(num_points: int, rate: int, generator: torch.Generator | None = None) -> Tensor:

@@ -4,7 +4,7 @@ Both reduce a gathered (rows, k, C) tensor by a max over the k neighbours. Autog
 expression keeps the whole (B, N, k, C) product (1.2 GB per tensor for conv1 at batch 16, k = 20),
 and its backward rebuilds it several times (``eq`` masks, zero fills, ``index_put``). Only one of
 the k entries per output element receives gradient — the maximal one — so these Functions keep the
-index of that neighbour (one byte per output element) and the backward touches only the winners:
+index of that neighbour (one byte per output element, so k ≤ 255) and the backward touches only the winners:
 a gather of the winning direction and support value, and one ``scatter_add_`` into the gathered
 rows. The forward runs in row chunks that stay in cache and never holds the whole product.
 
@@ -39,26 +39,50 @@ def _flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
     return (neighbors + offsets).reshape(b * n, k)
 
 
-def _winner_dtype(k: int) -> torch.dtype:
-    return torch.uint8 if k <= 255 else torch.int64
+def _max_and_winner(x: Tensor) -> tuple[Tensor, Tensor]:
+    """(r, k, C) → max over k (r, C) and the first maximal k (r, C) uint8.
+
+    The same as ``x.max(dim=1)`` but 2.5× faster on CPU: ``amax`` and a byte-wide ``amax`` over
+    the equality mask weighted k, k−1, …, 1 are vectorised, the indexed max is not.
+    """
+    k = x.shape[1]
+    value = x.amax(dim=1)
+    weights = torch.arange(k, 0, -1, dtype=torch.uint8, device=x.device).view(1, k, 1)
+    first = (x == value.unsqueeze(1)).view(torch.uint8).mul_(weights).amax(dim=1)
+    # A NaN row matches nowhere (first = 0): clamp so the backward's gather stays in range and
+    # the NaN propagates as a value instead of an index error.
+    return value, (k - first).clamp_(max=k - 1)
+
+
+def _needs_grad(*tensors: Tensor | None) -> bool:
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
+def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None,
+                     keep_winner: bool) -> tuple[Tensor, Tensor | None]:
+    """The forward, chunk by chunk: max over k of relu(d·kernel)[·support] and (optionally) the winner."""
+    rows, k, _ = directions.shape
+    sc = kernel.shape[1]
+    step = _rows_per_chunk(k, sc)
+    out = directions.new_empty(rows, sc)
+    winner = torch.empty(rows, sc, dtype=torch.uint8, device=directions.device) if keep_winner else None
+    with torch.no_grad():
+        for start in range(0, rows, step):
+            stop = min(start + step, rows)
+            theta = (directions[start:stop] @ kernel).relu_()  # (r, k, S·C)
+            if support is not None:
+                theta.mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
+            if keep_winner:
+                out[start:stop], winner[start:stop] = _max_and_winner(theta)
+            else:
+                torch.amax(theta, dim=1, out=out[start:stop])
+    return out, winner
 
 
 class _KernelResponseMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None):
-        rows, k, _ = directions.shape
-        sc = kernel.shape[1]
-        step = _rows_per_chunk(k, sc)
-        out = directions.new_empty(rows, sc)
-        winner = torch.empty(rows, sc, dtype=_winner_dtype(k), device=directions.device)
-        for start in range(0, rows, step):
-            stop = min(start + step, rows)
-            theta = torch.relu(directions[start:stop] @ kernel)  # (r, k, S·C)
-            if support is not None:
-                theta.mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
-            value, index = theta.max(dim=1)
-            out[start:stop] = value
-            winner[start:stop] = index
+        out, winner = _response_chunks(directions, kernel, flat_neighbors, support, keep_winner=True)
         ctx.save_for_backward(directions, kernel, flat_neighbors, winner, support)
         ctx.has_support = support is not None
         return out
@@ -107,28 +131,41 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
         (B, N, S·C), before the reduction over supports.
     """
     b, n, k, _ = directions.shape
+    if k > 255:
+        raise ValueError(f"at most 255 neighbours, got {k}")
     if directions.requires_grad:
         raise ValueError("kernel_response_max does not differentiate the neighbour directions")
     flat_support = None if support is None else support.reshape(-1, support.shape[-1])
     flat = _flat_rows(neighbors, n)
-    out = _KernelResponseMax.apply(directions.reshape(b * n, k, 3).contiguous(), kernel, flat, flat_support)
+    flat_directions = directions.reshape(b * n, k, 3).contiguous()
+    if _needs_grad(kernel, support):
+        out = _KernelResponseMax.apply(flat_directions, kernel, flat, flat_support)
+    else:
+        out = _response_chunks(flat_directions, kernel, flat, flat_support, keep_winner=False)[0]
     return out.view(b, n, -1)
+
+
+def _gather_max_chunks(features: Tensor, flat_neighbors: Tensor, keep_winner: bool) -> tuple[Tensor, Tensor | None]:
+    rows, k = flat_neighbors.shape
+    c = features.shape[1]
+    step = _rows_per_chunk(k, c)
+    out = features.new_empty(rows, c)
+    winner = torch.empty(rows, c, dtype=torch.uint8, device=features.device) if keep_winner else None
+    with torch.no_grad():
+        for start in range(0, rows, step):
+            stop = min(start + step, rows)
+            gathered = features.index_select(0, flat_neighbors[start:stop].reshape(-1)).view(stop - start, k, c)
+            if keep_winner:
+                out[start:stop], winner[start:stop] = _max_and_winner(gathered)
+            else:
+                torch.amax(gathered, dim=1, out=out[start:stop])
+    return out, winner
 
 
 class _GatherMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features: Tensor, flat_neighbors: Tensor):
-        rows, k = flat_neighbors.shape
-        c = features.shape[1]
-        step = _rows_per_chunk(k, c)
-        out = features.new_empty(rows, c)
-        winner = torch.empty(rows, c, dtype=_winner_dtype(k), device=features.device)
-        for start in range(0, rows, step):
-            stop = min(start + step, rows)
-            gathered = features.index_select(0, flat_neighbors[start:stop].reshape(-1)).view(stop - start, k, c)
-            value, index = gathered.max(dim=1)
-            out[start:stop] = value
-            winner[start:stop] = index
+        out, winner = _gather_max_chunks(features, flat_neighbors, keep_winner=True)
         ctx.save_for_backward(flat_neighbors, winner)
         ctx.num_source = features.shape[0]
         return out
@@ -145,6 +182,12 @@ class _GatherMax(torch.autograd.Function):
 def gather_max(features: Tensor, neighbors: Tensor) -> Tensor:
     """Channel-wise max over each point's neighbours, (B, M, C), (B, N, k) → (B, N, C), lean backward."""
     b, m, c = features.shape
-    n = neighbors.shape[1]
-    out = _GatherMax.apply(features.reshape(b * m, c), _flat_rows(neighbors, m))
+    n, k = neighbors.shape[1:]
+    if k > 255:
+        raise ValueError(f"at most 255 neighbours, got {k}")
+    flat_features, flat = features.reshape(b * m, c), _flat_rows(neighbors, m)
+    if _needs_grad(features):
+        out = _GatherMax.apply(flat_features, flat)
+    else:
+        out = _gather_max_chunks(flat_features, flat, keep_winner=False)[0]
     return out.view(b, n, c)
