@@ -1,15 +1,15 @@
 """The synthetic benchmark study: the paper's ablation rows, outlier robustness and neighbour counts.
 
-    python benchmarks/study_synthetic.py [--out runs/study] [--steps 300] [--rows A0 B0 B1 B2 D0 E0]
+    python benchmarks/study_synthetic.py [--out runs/study] [--steps 1500] [--rows A0 B0 B1 B2 D0 E0 K5 K10 K20 K40]
 
 1. one synthetic dataset (``hspose synth`` + ``hspose prepare``), the same for every row;
-2. every row trained with configs/study_synthetic.yaml, only ``model.preset`` changing (same data,
+2. every row trained with configs/study_synthetic.yaml (or ``--config``), only the model changing (same data,
    budget and seed);
 3. every row evaluated with several evaluation seeds (mean ± std) on the held-out test split with
    the generator's imperfect detections;
 4. the outlier-ratio sweep (background points mixed into every input cloud) for A0 and D0;
-5. the neighbour-number study: inference speed of the full-size network for RF-F = ORL = k
-   (accuracy only for the k of the trained rows: D0 = 10, E0 = 20);
+5. the neighbour-number study: inference speed of the full-size network for RF-F = ORL = k, and
+   its accuracy columns from the rows ``K<k>`` (D0 with RF-F = ORL = k, trained like every row);
 6. ``docs/results-synthetic.md`` with the tables, the robustness plot, wall times and commands.
 
 Every stage is resumable (training resumes, finished rows are skipped); run it in the background
@@ -56,6 +56,21 @@ PAPER = {
 ROW_NAMES = {"A0": "GPV-Pose (baseline)", "B0": "A0 + STE", "B1": "A0 + RF-F", "B2": "A0 + STE + RF-F",
              "C0": "B2 + average-pool context", "C1": "B2 + max-pool context", "D0": "B2 + ORL (full, k=10)",
              "E0": "D0 with k=20"}
+# The neighbour rows: D0 with RF-F = ORL = k (supplementary, "change the neighbour number simultaneously").
+NEIGHBOR_ROWS = {f"K{k}": k for k in (3, 5, 10, 20, 30, 40)}
+ROW_NAMES.update({row: f"D0 with RF-F = ORL = {k}" for row, k in NEIGHBOR_ROWS.items()})
+# Its table: 5°2cm, 5°5cm, IoU75 and FPS (RTX 3090) for k = 3, 5, 10, 20, 30, 40.
+PAPER_NEIGHBORS = {3: (39.0, 47.6, 73.1, 64), 5: (41.7, 52.8, 72.7, 59), 10: (46.5, 55.2, 74.7, 50),
+                   20: (46.2, 56.1, 75.3, 38), 30: (46.4, 56.6, 75.2, 30), 40: (39.6, 55.8, 70.3, 26)}
+NEIGHBOR_METRICS = ("5°2cm", "5°5cm", "IoU75")
+
+
+def direction_cell(ours: float, noise: float, paper: float) -> str:
+    """One cell of the direction table: ``=`` same sign as the paper's change, ``≠`` opposite,
+    ``·`` where either change is nothing (ours within one standard deviation, or the paper's 0)."""
+    if paper == 0 or ours == 0 or abs(ours) <= noise:
+        return "·"
+    return "=" if (ours > 0) == (paper > 0) else "≠"
 
 
 def stage(name):
@@ -63,9 +78,19 @@ def stage(name):
     return time.perf_counter()
 
 
+def row_model(row):
+    """``model.*`` overrides of a row: an ablation preset, or D0 with RF-F = ORL = k."""
+    if row in NEIGHBOR_ROWS:
+        k = NEIGHBOR_ROWS[row]
+        return ["model.preset=D0", f"model.num_neighbors={k}", f"model.context_neighbors={k}"]
+    if row not in PAPER:
+        raise ValueError(f"unknown row {row!r}; known: {', '.join([*PAPER, *NEIGHBOR_ROWS])}")
+    return [f"model.preset={row}"]
+
+
 def row_config(args, row):
-    return load_config(ROOT / "configs" / "study_synthetic.yaml", [
-        f"model.preset={row}", f"train.steps={args.steps}", f"data.root={args.out / 'data'}",
+    return load_config(args.config, [
+        *row_model(row), f"train.steps={args.steps}", f"data.root={args.out / 'data'}",
         f"train.out_dir={args.out / 'train' / row}", f"eval.detections={args.out / 'data' / 'segmentation_results'}"])
 
 
@@ -95,8 +120,10 @@ def fmt(stats, row="mean"):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "study")
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--rows", nargs="+", default=["A0", "B0", "B1", "B2", "D0", "E0"])
+    parser.add_argument("--config", type=Path, default=ROOT / "configs" / "study_synthetic.yaml",
+                        help="the recipe every row is trained with (only the model section changes)")
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--rows", nargs="+", default=["A0", "B0", "B1", "B2", "D0", "E0", "K5", "K10", "K20", "K40"])
     parser.add_argument("--train-frames", type=int, default=400)
     parser.add_argument("--test-frames", type=int, default=60)
     parser.add_argument("--data-seed", type=int, default=7)
@@ -108,6 +135,8 @@ def main(argv=None):
     parser.add_argument("--neighbors", nargs="+", type=int, default=[3, 5, 10, 20, 30, 40])
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results-synthetic.md")
     args = parser.parse_args(argv)
+    for row in args.rows:
+        row_model(row)  # an unknown row is an error before hours of work
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "study.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
@@ -133,7 +162,7 @@ def main(argv=None):
             train(config, resume=True)
             results["wall_s"][f"train_{row}"] = time.perf_counter() - start
         if row not in rows:
-            start = stage(f"evaluate {row} with {args.eval_seeds} seeds")
+            start = stage(f"evaluate {row} ({ROW_NAMES[row]}) with {args.eval_seeds} seeds")
             model = load_model(latest_checkpoint(config.train.out_dir))
             summaries, speed = [], None
             for s in range(args.eval_seeds):
@@ -189,10 +218,11 @@ def write_docs(args, results):
         "object instances), REAL275 intrinsics, sensor noise on; "
         "`hspose prepare` made the labels. Test inputs come from the generator's imperfect Mask R-CNN-like "
         "detections.",
-        f"- Training: configs/study_synthetic.yaml for every row, only `model.preset` changes: the paper's "
-        f"architecture with narrow channels (encoder 32/32/64/64/128, heads 128/64/64), {args.steps} steps of "
-        "batch 8, Ranger lr 1e-3 with the flat-cosine schedule, the official augmentation, no dropout, "
-        "BatchNorm statistics recomputed at the end (precise BN), training seed 1677330429, 2 CPU threads.",
+        f"- Training: `{Path(args.config).name}` for every row, only the model section changes (preset, or the "
+        f"neighbour count of the K rows): the paper's architecture with narrow channels (encoder "
+        f"32/32/64/64/128, heads 128/64/64), the same {args.steps} steps of batch 8 for every row, the "
+        "config's recipe (see its comments), the official augmentation, no dropout, BatchNorm statistics "
+        "recomputed at the end (precise BN), training seed 1677330429, 2 CPU threads.",
         f"- Evaluation: NOCS metric (legacy IoU, as papers report), mean ± std over {args.eval_seeds} evaluation "
         "seeds (point sampling and pooling keep-sets), AP in percent.",
         "",
@@ -201,11 +231,12 @@ def write_docs(args, results):
         "| row | method | " + " | ".join(METRICS) + " |",
         "|---|---|" + "---|" * len(METRICS),
     ]
-    for row, data in rows.items():
+    ablation = {row: data for row, data in rows.items() if row in PAPER}
+    for row, data in ablation.items():
         lines.append(f"| {row} | {ROW_NAMES[row]} | {fmt(data['stats'])} |")
     lines += ["", "The paper's REAL275 ablation (Table 4), for comparison:", "",
               "| row | " + " | ".join(METRICS) + " | FPS (RTX 3090) |", "|---|" + "---|" * (len(METRICS) + 1)]
-    for row in rows:
+    for row in ablation:
         lines.append(f"| {row} | " + " | ".join(str(v) for v in PAPER[row]) + " |")
     lines += ["", "### Which rows move the same way as in the paper",
               "For every row and metric: the sign of its difference to A0 here and in the paper "
@@ -213,19 +244,25 @@ def write_docs(args, results):
               "| row | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
     base = rows.get("A0")
     if base:
-        for row, data in rows.items():
+        for row, data in ablation.items():
             if row == "A0":
                 continue
             cells = []
             for i, m in enumerate(METRICS):
                 ours = data["stats"]["mean"][m][0] - base["stats"]["mean"][m][0]
                 noise = max(data["stats"]["mean"][m][1], base["stats"]["mean"][m][1])
-                paper = PAPER[row][i] - PAPER["A0"][i]
-                if abs(ours) <= noise or ours == 0:
-                    cells.append("·")
-                else:
-                    cells.append("=" if (ours > 0) == (paper > 0) else "≠")
+                cells.append(direction_cell(ours, noise, PAPER[row][i] - PAPER["A0"][i]))
             lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    trained_k = {NEIGHBOR_ROWS[row]: data for row, data in rows.items() if row in NEIGHBOR_ROWS}
+    if trained_k:
+        lines += ["", "## Neighbour number (RF-F = ORL = k): accuracy", "",
+                  "D0 with both neighbour counts set to k, trained and evaluated like every row above; the paper's "
+                  "values (supplementary, REAL275) in brackets.", "",
+                  "| k | " + " | ".join(NEIGHBOR_METRICS) + " |", "|---|" + "---|" * len(NEIGHBOR_METRICS)]
+        for k, data in sorted(trained_k.items()):
+            cells = [f"{data['stats']['mean'][m][0]:.1f} ± {data['stats']['mean'][m][1]:.1f} "
+                     f"({PAPER_NEIGHBORS[k][i]})" for i, m in enumerate(NEIGHBOR_METRICS)]
+            lines.append(f"| {k} | " + " | ".join(cells) + " |")
     if results.get("outliers"):
         lines += ["", "## Outlier robustness", "",
                   "Background points of the detection window mixed into every input cloud at the given ratio "
@@ -241,15 +278,15 @@ def write_docs(args, results):
         ks = list(next(iter(results["neighbors"].values())))
         lines += ["", "## Neighbour number (RF-F = ORL = k): inference speed",
                   "Full-size network (1028 points, 9.7 M parameters), hspose inference path, 2 CPU threads, "
-                  "objects per second (median of 3). Accuracy for k = 10 and 20 is rows D0 and E0 above; the "
-                  "other counts were not trained within this study's budget.", "",
+                  "objects per second (median of 3). Accuracy: the K rows above (where they were run).", "",
                   "| batch | " + " | ".join(f"k={k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
         for batch, speeds in results["neighbors"].items():
             lines.append(f"| {batch} | " + " | ".join(f"{speeds[k]:.2f}" for k in ks) + " |")
     lines += ["", "## Wall times (this 2-core machine, shared)", ""]
     lines += [f"- {k}: {v / 60:.1f} min" for k, v in results["wall_s"].items()]
     lines += ["", "## Reproduce", "", "```", "make setup",
-              f".venv/bin/python benchmarks/study_synthetic.py --steps {args.steps} --rows {' '.join(args.rows)}",
+              f".venv/bin/python benchmarks/study_synthetic.py --config configs/{Path(args.config).name} "
+              f"--steps {args.steps} --rows {' '.join(args.rows)}",
               "```", ""]
     notes = args.docs.with_suffix(".notes.md")
     if notes.is_file():

@@ -7,14 +7,20 @@ A checkpoint is a ``torch.save`` dict::
      # training checkpoints add: "step", "optimizer", "scheduler", "rng", "config", "git_revision", "seed", ...}
 
 Writes are atomic (temporary file in the same folder, fsync, rename), so a crash or a kill
-never leaves a truncated checkpoint behind. Official HS-Pose / GPV-Pose ``.pth`` files are
-recognised by their ``posenet_state_dict`` and converted on load.
+never leaves a truncated checkpoint behind; :func:`remove_orphan_temps` clears the temporary
+files of writes that a SIGKILL interrupted. Since version 2 every checkpoint carries
+``"checksum"``, a BLAKE2b digest of all its tensors (names, dtypes, shapes and bytes), checked
+on load: flipped bytes inside a weight are an error, not a silently different model. Official
+HS-Pose / GPV-Pose ``.pth`` files are recognised by their ``posenet_state_dict`` and converted on
+load.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +31,12 @@ from hspose.model.convert import TRAINING_ONLY_PREFIXES, convert_official_state_
 from hspose.model.hspose import HSPose, HSPoseConfig
 
 __all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "is_official_checkpoint",
-           "official_to_checkpoint"]
+           "official_to_checkpoint", "tensor_checksum", "remove_orphan_temps"]
 
 FORMAT = "hspose-checkpoint"
-VERSION = 1
+VERSION = 2  # 2: "checksum"
+# the temporary names of hspose.fileio.atomic_write: ".<name>.<random>.tmp"
+_TEMP_PATTERN = re.compile(r"^\..+\.pt\.[^.]+\.tmp$")
 log = logging.getLogger(__name__)
 
 
@@ -40,8 +48,45 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
             raise ValueError(f"checkpoint payload lacks {key!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"format": FORMAT, "version": VERSION, **payload}
+    data["checksum"] = tensor_checksum(data)
     atomic_write(path, lambda handle: torch.save(data, handle))
     return path
+
+
+def _tensors(value, name: str):
+    """(name, tensor) of every tensor inside nested dicts / lists / tuples, in a fixed order."""
+    if isinstance(value, torch.Tensor):
+        yield name, value
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            if key != "checksum":
+                yield from _tensors(item, f"{name}/{key}")
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            yield from _tensors(item, f"{name}/{i}")
+
+
+def tensor_checksum(data: dict) -> str:
+    """BLAKE2b hex digest over every tensor of ``data``: its name, dtype, shape and bytes."""
+    digest = hashlib.blake2b(digest_size=16)
+    for name, tensor in _tensors(data, ""):
+        t = tensor.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return digest.hexdigest()
+
+
+def remove_orphan_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files of checkpoint writes that never finished (a killed process)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for path in folder.iterdir():
+        if _TEMP_PATTERN.match(path.name) and path.is_file():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 def _read(path: Path) -> dict:
@@ -73,6 +118,11 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     for key in ("model_config", "model"):
         if key not in data:
             raise ValueError(f"checkpoint {path} lacks {key!r}")
+    if data.get("version", 1) >= 2:
+        if "checksum" not in data:
+            raise ValueError(f"checkpoint {path} lacks its checksum (version {data['version']}); it is damaged")
+        if tensor_checksum(data) != data["checksum"]:
+            raise ValueError(f"checkpoint {path} is damaged: its tensors do not match the stored checksum")
     return data
 
 

@@ -41,3 +41,27 @@ def test_missing_and_invalid_files(tmp_path):
     bad.write_text("train: [unclosed")
     with pytest.raises(ValueError, match="invalid YAML"):
         load_config(bad)
+
+
+@pytest.mark.parametrize("override,match", [
+    (["train.batch_size=-4"], r"train.batch_size=-4: must be >= 2"),
+    (["train.steps=0"], r"train.steps=0: must be >= 1"),
+    (["optim.lr=0"], r"optim.lr=0.0: must be > 0.0"),
+    (["optim.betas=[0.95, 1.5]"], r"optim.betas=\[0.95, 1.5\]: must be >= 0.0 and <= 0.9999"),
+    (["augment.p_box=1.5"], r"augment.p_box=1.5: must be >= 0.0 and <= 1.0"),
+    (["data.camera_fraction=-0.1"], r"data.camera_fraction=-0.1"),
+    (["data.workers=-1"], r"data.workers=-1: must be >= 0"),
+    (["data.sources=[Real, Kitchen]"], r"data.sources=\['Real', 'Kitchen'\]: must be 'Real' or 'CAMERA'"),
+    (["train.amp=fp32"], r"train.amp='fp32': must be 'bf16' or 'fp16'"),
+    (["train.threads=0"], r"train.threads=0: must be >= 1"),
+    (["eval.curve_every=-5"], r"eval.curve_every=-5: must be >= 0"),
+])
+def test_out_of_range_values_name_the_key(override, match):
+    with pytest.raises(ValueError, match=match):
+        load_config(None, override)
+
+
+def test_in_range_edges_are_accepted():
+    config = load_config(None, ["train.batch_size=2", "augment.p_box=0", "augment.p_pose=1", "train.amp=null",
+                                "train.threads=null", "data.camera_fraction=1"])
+    assert config.train.batch_size == 2 and config.augment.p_pose == 1.0 and config.train.amp is None

@@ -7,10 +7,13 @@ HELP = "run the synthetic demo end to end: generate data, prepare, train, evalua
 def add_arguments(parser):
     parser.add_argument("--out", default="runs/demo", help="output folder (re-running reuses what is done)")
     parser.add_argument("--config", default=None, help="training config (default configs/synthetic_demo.yaml)")
-    parser.add_argument("--train-frames", type=int, default=160)
-    parser.add_argument("--test-frames", type=int, default=30)
+    parser.add_argument("--train-frames", type=int, default=400)
+    parser.add_argument("--test-frames", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0, help="data seed")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--validate", action="store_true",
+                        help="hold every 5th training scene out of training and draw the learning curve on it "
+                             "(how recipes are chosen: never on the test frames)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
 
@@ -18,5 +21,5 @@ def run(args) -> int:
     from hspose.engine.demo import run_demo
 
     run_demo(args.out, args.config, train_frames=args.train_frames, test_frames=args.test_frames, seed=args.seed,
-             workers=args.workers, overrides=args.overrides)
+             workers=args.workers, overrides=args.overrides, validate=args.validate)
     return 0

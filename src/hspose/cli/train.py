@@ -9,7 +9,9 @@ def add_arguments(parser):
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set train.steps=1000 --set model.preset=E0")
     parser.add_argument("--resume", nargs="?", const=True, default=None, metavar="CKPT",
-                        help="resume the run in train.out_dir from its latest checkpoint, or from CKPT")
+                        help="resume the run in train.out_dir from its newest intact checkpoint, or from CKPT")
+    parser.add_argument("--force", action="store_true",
+                        help="train.out_dir holds an earlier run: move it aside (OUT.previous-<time>) and start afresh")
 
 
 def run(args) -> int:
@@ -17,7 +19,7 @@ def run(args) -> int:
     from hspose.engine.train import train
 
     config = load_config(args.config, args.overrides)
-    result = train(config, resume=args.resume)
+    result = train(config, resume=args.resume, force=args.force)
     state = "interrupted" if result["interrupted"] else "finished"
     print(f"{state} at step {result['step']} ({result['skipped_steps']} non-finite steps skipped); "
           f"checkpoints in {config.train.out_dir}/checkpoints")

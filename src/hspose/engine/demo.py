@@ -14,7 +14,7 @@ from pathlib import Path
 
 from hspose.config import load_config
 
-__all__ = ["run_demo", "DEMO_CONFIG"]
+__all__ = ["run_demo", "DEMO_CONFIG", "hold_out_scenes", "plot_learning_curve", "learning_curve_table"]
 
 log = logging.getLogger("hspose.demo")
 DEMO_CONFIG = Path(__file__).resolve().parents[3] / "configs" / "synthetic_demo.yaml"
@@ -50,9 +50,87 @@ def plot_training_curve(metrics_path: Path, out_path: Path) -> Path | None:
     return out_path
 
 
-def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 160,
-             test_frames: int = 30, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
-             frames_per_scene: int = 5) -> Path:
+FIT_LIST, VALIDATION_LIST = "Real/train_fit_list.txt", "Real/validation_list.txt"
+
+
+def hold_out_scenes(root: str | Path, every: int = 5) -> tuple[str, str]:
+    """Split the synthetic training list by scene: every ``every``-th scene is the validation split.
+
+    Writes ``FIT_LIST`` and ``VALIDATION_LIST`` (relative to ``root``) and returns them. Recipes are
+    chosen on this split, drawn from the training instances, never on the test frames.
+    """
+    root = Path(root)
+    frames = [line.strip() for line in (root / "Real" / "train_list.txt").read_text().splitlines() if line.strip()]
+    scenes = sorted({f.rsplit("/", 1)[0] for f in frames})
+    held = set(scenes[::every])
+    if not held or len(held) == len(scenes):
+        raise ValueError(f"{root}: {len(scenes)} training scenes cannot be split every {every}")
+    from hspose.fileio import atomic_write_bytes
+
+    for name, keep in ((FIT_LIST, False), (VALIDATION_LIST, True)):
+        chosen = [f for f in frames if (f.rsplit("/", 1)[0] in held) == keep]
+        atomic_write_bytes(root / name, ("\n".join(chosen) + "\n").encode())
+    return FIT_LIST, VALIDATION_LIST
+
+
+def _curve_records(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+
+
+def plot_learning_curve(curve_path: Path, out_path: Path) -> Path | None:
+    """Held-out median y/x-axis errors (°) and translation error (cm) against the step, with the
+    constant predictor's axis errors as dashed lines."""
+    records = _curve_records(curve_path)
+    if not records:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in records]
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for key, label, color in (("y_deg", "y axis", "tab:green"), ("x_deg", "x axis", "tab:red")):
+        ax.plot(steps, [r[key] for r in records], marker="o", ms=3, color=color, label=f"{label} (°)")
+        ax.axhline(records[-1][f"constant_{key}"], color=color, ls="--", lw=1,
+                   label=f"{label}, constant predictor")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("median angle error (°)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    right = ax.twinx()
+    right.plot(steps, [r["t_cm"] for r in records], marker="s", ms=3, color="tab:blue", label="translation (cm)")
+    right.set_ylabel("median translation error (cm)")
+    right.set_ylim(bottom=0)
+    lines = ax.get_legend_handles_labels()
+    more = right.get_legend_handles_labels()
+    ax.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7, loc="upper right")
+    ax.set_title("held-out error during training", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path
+
+
+def learning_curve_table(curve_path: Path) -> str | None:
+    """Markdown: the first and last learning-curve records next to the constant predictor."""
+    records = _curve_records(curve_path)
+    if not records:
+        return None
+    rows = ["| | median y axis (°) | median x axis (°) | median translation (cm) |", "|---|---:|---:|---:|"]
+    for r in ([records[0], records[-1]] if len(records) > 1 else records):
+        rows.append(f"| network, step {r['step']} | {r['y_deg']:.1f} | {r['x_deg']:.1f} | {r['t_cm']:.2f} |")
+    last = records[-1]
+    rows.append(f"| constant predictor (training mean axes) | {last['constant_y_deg']:.1f} | "
+                f"{last['constant_x_deg']:.1f} | — |")
+    return "\n".join(rows)
+
+
+def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 400,
+             test_frames: int = 60, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
+             frames_per_scene: int = 5, validate: bool = False) -> Path:
+    """Run the demo into ``out_dir``; ``validate`` trains without the held-out training scenes
+    (:func:`hold_out_scenes`) and draws the learning curve on them: the mode recipes are chosen in."""
     from hspose.checkpoint import load_model
     from hspose.data.prepare import prepare
     from hspose.engine.evaluate import evaluate_model, render_overlays
@@ -76,6 +154,12 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     start = _stage("2/4 prepare (labels, model points, lists)")
     prepare(data_dir, workers=workers)
     timings["prepare_s"] = time.perf_counter() - start
+    if validate:
+        fit, held = hold_out_scenes(data_dir)
+        config = load_config(config_path or DEMO_CONFIG, [f"data.root={data_dir}", f"train.out_dir={train_dir}",
+                                                          f"eval.detections={data_dir / 'segmentation_results'}",
+                                                          f"data.train_list={fit}", f"eval.curve_list={held}",
+                                                          *(overrides or [])])
 
     start = _stage(f"3/4 train {config.train.steps} steps ({config.model})")
     last = latest_checkpoint(train_dir)
@@ -96,6 +180,12 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     timings["evaluate_s"] = time.perf_counter() - start
 
     sections = {}
+    curve_file = train_dir / "learning_curve.jsonl"
+    where = "held-out training scenes (validation)" if validate else "held-out test frames, ground-truth masks"
+    learning = plot_learning_curve(curve_file, eval_dir / "learning_curve.png")
+    if learning:
+        sections[f"Learning curve ({config.eval.curve_samples} fixed objects of the {where})"] = (
+            f"![learning curve]({learning.name})\n\n{learning_curve_table(curve_file)}")
     curve = plot_training_curve(train_dir / "metrics.jsonl", eval_dir / "training_loss.png")
     if curve:
         sections["Training loss"] = f"![training loss]({curve.name})"

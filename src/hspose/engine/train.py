@@ -14,12 +14,12 @@ the sample positions and rank 0 alone writes checkpoints and logs.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import random
 import re
-import signal
 import subprocess
 import time
 import warnings
@@ -30,17 +30,30 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
-from hspose.checkpoint import load_checkpoint, save_checkpoint
+from hspose.categories import symmetry_flags
+from hspose.checkpoint import load_checkpoint, remove_orphan_temps, save_checkpoint
 from hspose.config import ExperimentConfig, config_to_dict, model_config, save_config
 from hspose.data.augment import Augmenter
 from hspose.data.datasets import MixedDataset, MixedSourceSampler, PoseDataset
+from hspose.engine.hooks import (
+    HookBase,
+    LearningCurve,
+    MetricsLogger,
+    PeriodicCheckpointer,
+    PeriodicValidation,
+    PreciseBatchNorm,
+    ProgressBar,
+    SignalHandler,
+    TensorBoardWriter,
+    constant_axes,
+)
 from hspose.engine.optim import build_optimizer
 from hspose.engine.schedule import build_scheduler
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
 from hspose.structures import PoseSample
 
-__all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint"]
+__all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint", "collate", "training_axes"]
 
 log = logging.getLogger("hspose.train")
 CHECKPOINT_PATTERN = re.compile(r"step_(\d+)\.pt$")
@@ -58,10 +71,15 @@ def git_revision() -> str:
         return "unknown"
 
 
-def latest_checkpoint(out_dir: str | Path) -> Path | None:
+def checkpoints_newest_first(out_dir: str | Path) -> list[Path]:
     folder = Path(out_dir) / "checkpoints"
-    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := CHECKPOINT_PATTERN.search(p.name))]
-    return max(found)[1] if found else None
+    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := CHECKPOINT_PATTERN.match(p.name))]
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def latest_checkpoint(out_dir: str | Path) -> Path | None:
+    found = checkpoints_newest_first(out_dir)
+    return found[0] if found else None
 
 
 def build_datasets(config: ExperimentConfig) -> tuple[MixedDataset, list[float]]:
@@ -73,7 +91,8 @@ def build_datasets(config: ExperimentConfig) -> tuple[MixedDataset, list[float]]
     datasets = [PoseDataset(d.root, source, "train", num_points=d.num_points, seed=config.seed + i,
                             min_points=d.min_points, mean_size_source=d.mean_size_source,
                             handle_visibility=d.handle_visibility, mask_noise_p=d.mask_noise_p,
-                            camera_depth=d.camera_depth)
+                            camera_depth=d.camera_depth,
+                            list_file=Path(d.root) / d.train_list if d.train_list and source == "Real" else None)
                 for i, source in enumerate(sources)]
     if len(sources) == 1:
         probabilities = [1.0]
@@ -100,12 +119,31 @@ class _RankSampler(Sampler[int]):
                 yield self.base.index_at(position)
 
 
-def _collate(samples: list[PoseSample]) -> PoseSample:
+def collate(samples: list[PoseSample]) -> PoseSample:
     return PoseSample(*(torch.stack(field) for field in zip(*samples)))
+
+
+_collate = collate  # the earlier private name
 
 
 def _to_device(batch: PoseSample, device: torch.device) -> PoseSample:
     return PoseSample(*(t.to(device, non_blocking=True) for t in batch))
+
+
+@contextlib.contextmanager
+def _deterministic_kernels(enabled: bool, device: torch.device):
+    """``torch.use_deterministic_algorithms(enabled)`` for the block, then the previous setting.
+
+    On CUDA an op without a deterministic kernel warns instead of failing (bit-exact GPU training
+    also needs CUBLAS_WORKSPACE_CONFIG, which the user sets before start-up).
+    """
+    previous, previous_warn = torch.are_deterministic_algorithms_enabled(), \
+        torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(enabled, warn_only=device.type == "cuda")
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
 
 
 def _resolve_device(name: str) -> torch.device:
@@ -120,8 +158,9 @@ def _resolve_device(name: str) -> torch.device:
 class Trainer:
     """One training run (see the module docstring); ``run()`` trains to ``train.steps``."""
 
-    def __init__(self, config: ExperimentConfig, resume: str | Path | bool | None = None):
+    def __init__(self, config: ExperimentConfig, resume: str | Path | bool | None = None, force: bool = False):
         self.config = config
+        self.resume_requested, self.force = bool(resume), bool(force)
         self.distributed = dist.is_available() and dist.is_initialized()
         self.rank = dist.get_rank() if self.distributed else 0
         self.world = dist.get_world_size() if self.distributed else 1
@@ -135,21 +174,23 @@ class Trainer:
         torch.set_num_threads(threads)
         self.out_dir = Path(config.train.out_dir)
         self._stop_signal: int | None = None
+        self.hooks: list[HookBase] = []
+        self.writer = None  # a TensorBoard SummaryWriter while the TensorBoardWriter hook runs
+        self.last_values: dict[str, float] = {}
+        self.samples_per_s = self.data_fraction = self.data_time = 0.0
         self._datasets: tuple[MixedDataset, list[float]] | None = None
 
         seed = config.seed + self.rank
         random.seed(seed)
         np.random.seed(seed % 2**32)
         torch.manual_seed(seed)
-        self.model = HSPose(model_config(config)).to(device)
+        self.model = self.build_model().to(device)
         self.criterion = HSPoseCriterion(LossWeights(**config.loss.weights),
                                          official_plane_offset=config.loss.official_plane_offset)
         a = config.augment
         self.augmenter = Augmenter(a.p_box, a.p_pose, a.p_cage, a.p_stretch)
         o = config.optim
-        self.optimizer = build_optimizer(self.model.parameters(), lr=o.lr, lookahead_steps=o.lookahead_steps,
-                                         lookahead_alpha=o.lookahead_alpha,
-                                         gradient_centralization=o.gradient_centralization)
+        self.optimizer = self.build_optimizer(self.model)
         self.scheduler = build_scheduler(self.optimizer, config.train.steps, warmup_steps=o.warmup_steps,
                                          warmup_factor=o.warmup_factor, anneal_start=o.anneal_start)
         # Augmentation draws on the batch's device; pooling keep-sets are drawn on the CPU, as official.
@@ -161,16 +202,47 @@ class Trainer:
         self.scaler = None
         if config.train.amp == "fp16" and device.type == "cuda":
             self.scaler = torch.amp.GradScaler("cuda")
-        if resume:
-            path = latest_checkpoint(self.out_dir) if resume is True else Path(resume)
-            if path is None:
-                log.info("no checkpoint in %s: starting from scratch", self.out_dir)
-            else:
-                self.load(path)
+        if resume and self.out_dir.is_dir():
+            self.datasets()  # a bad data root fails here, before the run's log is touched
+            if self.is_main:
+                _log_to_file(self)  # so that a fallback to an older checkpoint is in the run's log too
+        try:
+            if resume is True:
+                self._resume_latest()
+            elif resume:
+                self.load(Path(resume))
+        except BaseException:
+            _stop_log_file(self)
+            raise
         self.ddp_model = self.model
         if self.distributed:
             self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    # ------------------------------------------------------------------ parts (override to change)
+    def build_model(self) -> torch.nn.Module:
+        return HSPose(model_config(self.config))
+
+    def build_optimizer(self, model: torch.nn.Module) -> torch.optim.Optimizer:
+        """Ranger over the model's parameters; ``optim.gradient_centralization_exclude`` names the
+        parameters (name prefixes) whose gradients are not centralised."""
+        o = self.config.optim
+        params = list(model.named_parameters())
+        excluded = [p for name, p in params if name.startswith(tuple(o.gradient_centralization_exclude))]
+        if o.gradient_centralization_exclude:
+            known = [prefix for prefix in o.gradient_centralization_exclude
+                     if not any(name.startswith(prefix) for name, _ in params)]
+            if known:
+                raise ValueError(f"optim.gradient_centralization_exclude: no parameter is named {known[0]!r}…")
+            ids = {id(p) for p in excluded}
+            groups = [{"params": [p for _, p in params if id(p) not in ids]},
+                      {"params": excluded, "gradient_centralization": False}]
+        else:
+            groups = [p for _, p in params]
+        if len(o.betas) != 2:
+            raise ValueError(f"optim.betas must be two numbers (β1, β2), got {o.betas}")
+        return build_optimizer(groups, lr=o.lr, betas=tuple(o.betas), lookahead_steps=o.lookahead_steps,
+                               lookahead_alpha=o.lookahead_alpha, gradient_centralization=o.gradient_centralization)
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -198,8 +270,27 @@ class Trainer:
         log.info("checkpoint %s", path)
         return path
 
-    def load(self, path: Path) -> None:
-        data = load_checkpoint(path)
+    def _resume_latest(self) -> None:
+        """Resume from the newest checkpoint that loads; a damaged one is reported and skipped."""
+        candidates = checkpoints_newest_first(self.out_dir)
+        if not candidates:
+            log.info("no checkpoint in %s: starting from scratch", self.out_dir)
+            return
+        for path in candidates:
+            try:
+                data = load_checkpoint(path)
+            except ValueError as error:  # unreadable or failing its checksum: a damaged file
+                log.warning("%s; falling back to the previous checkpoint", error)
+                continue
+            if path != candidates[0]:
+                log.warning("resuming from %s, the newest intact checkpoint", path)
+            self.load(path, data)
+            return
+        raise ValueError(f"no intact checkpoint in {self.out_dir / 'checkpoints'}: all {len(candidates)} are damaged")
+
+    def load(self, path: Path, data: dict | None = None) -> None:
+        """Restore the training state of checkpoint ``path`` (``data``: its already-read contents)."""
+        data = load_checkpoint(path) if data is None else data
         for key in ("optimizer", "scheduler", "step", "rng"):
             if key not in data:
                 raise ValueError(f"{path} is not a training checkpoint (no {key!r}); it cannot be resumed")
@@ -235,7 +326,7 @@ class Trainer:
         # global RNG that dropout uses (a resumed run creates its iterator at another point).
         generator = torch.Generator().manual_seed(self.config.seed + seed_offset)
         return DataLoader(dataset, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
-                          collate_fn=_collate, generator=generator, pin_memory=self.device.type == "cuda",
+                          collate_fn=collate, generator=generator, pin_memory=self.device.type == "cuda",
                           prefetch_factor=4 if workers else None, drop_last=True)
 
     def loader(self) -> DataLoader:
@@ -250,6 +341,10 @@ class Trainer:
     # ------------------------------------------------------------------ one step
     def train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
         """Augment, forward, loss, backward, clip, step. Returns (named loss values, finite?)."""
+        with _deterministic_kernels(self.config.train.deterministic, self.device):
+            return self._train_step(batch)
+
+    def _train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
         self.model.train()
         batch = self.augmenter(_to_device(batch, self.device), self.augment_generator)
         amp = self.config.train.amp
@@ -316,109 +411,135 @@ class Trainer:
             m.momentum = momentum
         log.info("BatchNorm statistics recomputed over %d batches", num_batches)
 
-    # ------------------------------------------------------------------ the loop
-    def _on_signal(self, signum, frame):
-        self._stop_signal = signum
-        log.warning("signal %d: saving a checkpoint after this step", signum)
+    # ------------------------------------------------------------------ hooks and the loop
+    def request_stop(self, signum: int | None = None) -> None:
+        """Stop after the current step (its checkpoint is written first)."""
+        self._stop_signal = signum if signum is not None else -1
 
-    def run(self) -> dict:
-        cfg = self.config.train
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_signal is not None
+
+    def register_hooks(self, hooks: list[HookBase]) -> None:
+        for hook in hooks:
+            hook.trainer = self
+        self.hooks.extend(hooks)
+
+    def build_hooks(self) -> list[HookBase]:
+        """The default hooks, in order; override to add or replace some (see hspose.engine.hooks)."""
+        cfg, ecfg = self.config.train, self.config.eval
+        hooks: list[HookBase] = [SignalHandler(), ProgressBar()]
         if self.is_main:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            save_config(self.config, self.out_dir / "config.yaml")
-            log.info("config: %s", json.dumps(config_to_dict(self.config)))
-            log.info("git revision %s, seed %d, world size %d, device %s, threads %d", git_revision(),
-                     self.config.seed, self.world, self.device, torch.get_num_threads())
-        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        writer = self._tensorboard() if self.is_main else None
-        metrics_file = open(self.out_dir / "metrics.jsonl", "a") if self.is_main else None  # noqa: SIM115
-        if self.step == 0:
-            self.save()  # the untrained model: the baseline every evaluation of this run is compared to
-        last: dict[str, float] = {}
-        try:
-            from tqdm import tqdm
+            if cfg.tensorboard:
+                hooks.append(TensorBoardWriter())
+            hooks.append(MetricsLogger(cfg.log_every))
+            if ecfg.every:
+                hooks.append(PeriodicValidation(ecfg.every))
+            if ecfg.curve_every:
+                hooks.append(self.build_learning_curve())
+        hooks += [PreciseBatchNorm(cfg.precise_bn_batches), PeriodicCheckpointer(cfg.checkpoint_every)]
+        return hooks
 
-            bar = tqdm(total=cfg.steps, initial=self.step, disable=not self.is_main, desc=self.config.name,
-                       unit="step", dynamic_ncols=True)
-            start, start_step = time.perf_counter(), self.step
-            data_time, tic = 0.0, time.perf_counter()
-            for batch in self.loader():
-                data_time += time.perf_counter() - tic
-                values, _ = self.train_step(batch)
-                last = values
-                elapsed = time.perf_counter() - start
-                samples_per_s = (self.step - start_step) * cfg.batch_size * self.world / max(elapsed, 1e-9)
-                bar.update(1)
-                bar.set_postfix(loss=f"{values['total']:.3f}", samples_s=f"{samples_per_s:.1f}")
-                if self.is_main and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
-                    lr = self.optimizer.param_groups[0]["lr"]
-                    record = {"step": self.step, "lr": lr, "samples_per_s": samples_per_s,
-                              "data_fraction": data_time / max(elapsed, 1e-9),
-                              "skipped_steps": self.skipped_steps, **values}
-                    metrics_file.write(json.dumps(record) + "\n")
-                    metrics_file.flush()
-                    log.info("step %d loss %.4f lr %.2e %.1f samples/s", self.step, values["total"], lr,
-                             samples_per_s)
-                    if writer:
-                        for key, value in values.items():
-                            writer.add_scalar(f"loss/{key}", value, self.step)
-                        writer.add_scalar("train/lr", lr, self.step)
-                        writer.add_scalar("train/samples_per_s", samples_per_s, self.step)
-                if self.config.eval.every and self.step % self.config.eval.every == 0:
-                    self._validate(writer)
-                if self.step == cfg.steps and cfg.precise_bn_batches:
-                    self.recompute_batch_norm(cfg.precise_bn_batches)
-                if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or self._stop_signal:
-                    self.save()
-                if self._stop_signal:
-                    break
-                tic = time.perf_counter()
-            bar.close()
-        finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-            if writer:
-                writer.close()
-            if metrics_file:
-                metrics_file.close()
-        return {"step": self.step, "skipped_steps": self.skipped_steps, "last": last,
-                "interrupted": self._stop_signal is not None}
+    def build_learning_curve(self) -> LearningCurve:
+        """Held-out errors on ``eval.curve_samples`` items of ``eval.curve_list`` (or the test list)."""
+        d, e = self.config.data, self.config.eval
+        split = "train" if e.curve_list else "test"
+        list_file = Path(d.root) / e.curve_list if e.curve_list else None
+        held_out = PoseDataset(d.root, "Real", split, num_points=d.num_points, seed=e.seed, min_points=d.min_points,
+                               mean_size_source=d.mean_size_source, handle_visibility=d.handle_visibility,
+                               mask_noise_p=0.0, list_file=list_file)
+        dataset, _ = self.datasets()
+        rotations, x_valid = training_axes(dataset)
+        return LearningCurve(e.curve_every, held_out, e.curve_samples, constant_axes(rotations, x_valid),
+                             seed=e.seed, batch_size=self.config.train.batch_size)
 
-    def _tensorboard(self):
-        if not self.config.train.tensorboard:
-            return None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            log.warning("tensorboard is not installed; install hspose[tb] for TensorBoard logs")
-            return None
-        return SummaryWriter(str(self.out_dir / "tensorboard"))
-
-    def _validate(self, writer) -> None:
+    def _prepare_out_dir(self) -> None:
+        """Check the data first, then claim the output folder: nothing is written for a doomed run."""
+        self.datasets()
         if not self.is_main:
             return
-        from hspose.engine.evaluate import evaluate_model
+        if not self.resume_requested and self.out_dir.is_dir() and any(self.out_dir.iterdir()):
+            aside = self.out_dir.with_name(f"{self.out_dir.name}.previous-{time.strftime('%Y%m%d-%H%M%S')}")
+            if not self.force:
+                held = ", ".join(sorted(p.name for p in self.out_dir.iterdir())[:4])
+                raise ValueError(f"{self.out_dir} already holds a run ({held}…); add --resume to continue it, "
+                                 f"or --force to move it aside (to {aside.name})")
+            self.out_dir.rename(aside)
+            log.warning("moved the earlier run in %s aside to %s", self.out_dir, aside)
+        checkpoints = self.out_dir / "checkpoints"
+        for orphan in remove_orphan_temps(checkpoints):
+            log.info("removed the unfinished checkpoint write %s", orphan)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        _log_to_file(self)
+        save_config(self.config, self.out_dir / "config.yaml")
+        log.info("config: %s", json.dumps(config_to_dict(self.config)))
+        log.info("git revision %s, seed %d, world size %d, device %s, threads %d", git_revision(),
+                 self.config.seed, self.world, self.device, torch.get_num_threads())
 
-        ecfg = self.config.eval
-        result = evaluate_model(self.model, self.config, split=ecfg.split, detections=ecfg.detections,
-                                seed=ecfg.seed, max_frames=ecfg.max_frames)
-        summary = result["metrics"].summary()["mean"]
-        log.info("validation at step %d: %s", self.step, {k: round(v * 100, 1) for k, v in summary.items()})
-        if writer:
-            for key, value in summary.items():
-                writer.add_scalar(f"val/{key}", value * 100, self.step)
+    def run(self) -> dict:
+        """Train from the current step to ``train.steps`` (or until a stop request), running the hooks."""
+        try:
+            self._prepare_out_dir()
+        except BaseException:
+            _stop_log_file(self)
+            raise
+        if not self.hooks:
+            self.register_hooks(self.build_hooks())
+        self.last_values = {}
+        try:
+            for hook in self.hooks:
+                hook.before_train()
+            start, start_step = time.perf_counter(), self.step
+            self.data_time, tic = 0.0, time.perf_counter()
+            for batch in self.loader():
+                self.data_time += time.perf_counter() - tic
+                for hook in self.hooks:
+                    hook.before_step()
+                self.last_values, _ = self.train_step(batch)
+                elapsed = max(time.perf_counter() - start, 1e-9)
+                self.samples_per_s = (self.step - start_step) * self.config.train.batch_size * self.world / elapsed
+                self.data_fraction = self.data_time / elapsed
+                for hook in self.hooks:
+                    hook.after_step()
+                if self.stop_requested:
+                    break
+                tic = time.perf_counter()
+        finally:
+            for hook in self.hooks:
+                hook.after_train()
+            _stop_log_file(self)
+        return {"step": self.step, "skipped_steps": self.skipped_steps, "last": self.last_values,
+                "interrupted": self._stop_signal is not None}
 
 
-def train(config: ExperimentConfig, resume: str | Path | bool | None = None) -> dict:
-    """Train (or resume) one experiment; under ``torchrun`` this initialises the process group."""
+def training_axes(dataset: MixedDataset) -> tuple[np.ndarray, np.ndarray]:
+    """(rotations (n, 3, 3), x-axis defined (n,)) of every training item, read from the index."""
+    rotations, valid = [], []
+    for part in dataset.datasets:
+        # the instance index (``index`` once the data package keeps it as one object)
+        index = getattr(part, "index", None)
+        rotation = index.rotation if index is not None else part._rotation
+        handle = index.handle if index is not None else part._handle
+        symmetric = np.array([symmetry_flags(int(c), bool(h))[0] > 0.5 for c, h in zip(part.categories, handle)],
+                             dtype=bool)
+        rotations.append(np.asarray(rotation, np.float64))
+        valid.append(~symmetric)
+    return np.concatenate(rotations), np.concatenate(valid)
+
+
+def train(config: ExperimentConfig, resume: str | Path | bool | None = None, force: bool = False) -> dict:
+    """Train (or resume) one experiment; under ``torchrun`` this initialises the process group.
+
+    A non-empty ``train.out_dir`` is refused unless ``resume`` (continue it) or ``force`` (move it
+    aside to ``<out_dir>.previous-<time>``); the data root is checked before anything is written.
+    """
     started_here = False
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
         backend = "nccl" if torch.cuda.is_available() and config.train.device != "cpu" else "gloo"
         dist.init_process_group(backend)
         started_here = True
     try:
-        trainer = Trainer(config, resume=resume)
-        _log_to_file(trainer)
+        trainer = Trainer(config, resume=resume, force=force)
         return trainer.run()
     finally:
         if started_here:
@@ -426,15 +547,21 @@ def train(config: ExperimentConfig, resume: str | Path | bool | None = None) -> 
 
 
 def _log_to_file(trainer: Trainer) -> None:
-    if not trainer.is_main:
+    """Copy the ``hspose`` log into ``out_dir/train.log`` until :func:`_stop_log_file`."""
+    if not trainer.is_main or getattr(trainer, "_log_handler", None) is not None:
         return
     trainer.out_dir.mkdir(parents=True, exist_ok=True)
-    path = trainer.out_dir / "train.log"
+    handler = logging.FileHandler(trainer.out_dir / "train.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("hspose")
-    if not any(isinstance(h, logging.FileHandler) and Path(h.baseFilename) == path.resolve() for h in root.handlers):
-        handler = logging.FileHandler(path)
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-        root.addHandler(handler)
-        root.setLevel(logging.INFO)
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    trainer._log_handler = handler
 
 
+def _stop_log_file(trainer: Trainer) -> None:
+    handler = getattr(trainer, "_log_handler", None)
+    if handler is not None:
+        logging.getLogger("hspose").removeHandler(handler)
+        handler.close()
+        trainer._log_handler = None
