@@ -211,3 +211,27 @@ def test_torchvision_maskrcnn_builds_and_runs_without_download():
 def test_missing_extra_names_the_install_command():
     with pytest.raises(MissingExtra, match=r"pip install 'hspose\[camera\]'"):
         require("hspose_no_such_package_xyz", "camera", "the test")
+
+
+def test_the_shims_nms_matches_a_brute_force_reference():
+    from torchvision_cpu_shim import greedy_nms
+
+    def reference(boxes, scores, threshold):
+        def iou(a, b):
+            w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+            h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+            union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - w * h
+            return w * h / union
+        keep = []
+        for i in sorted(range(len(boxes)), key=lambda i: -scores[i]):
+            if all(iou(boxes[i], boxes[j]) <= threshold for j in keep):
+                keep.append(i)
+        return keep
+
+    rng = np.random.default_rng(0)
+    for threshold in (0.3, 0.5, 0.7):
+        corner = rng.uniform(0, 50, size=(60, 2))
+        boxes = np.concatenate([corner, corner + rng.uniform(5, 30, size=(60, 2))], axis=1)
+        scores = rng.permutation(60) / 60.0  # distinct scores: one valid order
+        got = greedy_nms(torch.from_numpy(boxes), torch.from_numpy(scores), threshold).tolist()
+        assert got == reference(boxes.tolist(), scores.tolist(), threshold)

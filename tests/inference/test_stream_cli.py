@@ -233,6 +233,9 @@ def test_realsense_through_a_fake_pipeline_matches_the_folder_stream(setup, tmp_
     assert sorted(p.name for p in record.glob("*_depth.png")) == ["000000_depth.png", "000002_depth.png",
                                                                   "000003_depth.png"]
     np.testing.assert_array_equal(np.asarray(Image.open(record / "000000_depth.png")), replay[0][1])
+    # a second recording never overwrites the first
+    assert main(["predict", "--realsense", "--detector", f"{root / 'stub_detector.py'}:detect", "--checkpoint",
+                 str(checkpoint), "--record", str(record)]) == 2
 
 
 def test_realsense_without_pyrealsense2_gives_the_install_hint(setup, caplog, monkeypatch):

@@ -138,6 +138,10 @@ def _validate(args):
         (check_writable_folder if (args.depth_dir or streaming) else check_writable_file)(args.viz, "--viz")
     if args.record:
         check_writable_folder(args.record, "--record")
+        from pathlib import Path
+
+        if any(Path(args.record).glob("*_depth.png")):
+            raise ValueError(f"--record {args.record}: already holds a recording; choose a new folder")
 
 
 def _estimator(args):
