@@ -133,6 +133,34 @@ def _check_settings(manifest_path: Path, recorded: dict) -> None:
         raise ValueError(f"{manifest_path} was written with other settings ({old}); use a fresh --out")
 
 
+def _manifest(recorded: dict, intr, opts: SynthOptions, pools: dict, frames: tuple[int, int], status: dict,
+              seconds: float, workers: int) -> dict:
+    train_frames, test_frames = frames
+    fps = opts.frames_per_scene
+    return {
+        "format": FORMAT,
+        **recorded,
+        "camera_intrinsics": intr.as_dict(),
+        "counts": {
+            "train_frames": train_frames,
+            "test_frames": test_frames,
+            "train_scenes": -(-train_frames // fps),
+            "test_scenes": -(-test_frames // fps),
+            "train_instances": len(pools["train"]),
+            "test_instances": len(pools["test"]),
+            "distractor_models": len(pools["distractor"]),
+            "frames_written": status["written"],
+            "frames_skipped": status["skipped"],
+        },
+        "versions": _versions(),
+        "timing": {
+            "seconds": round(seconds, 3),
+            "workers": int(workers),
+            "frames_per_second": round(status["written"] / seconds, 3) if status["written"] else None,
+        },
+    }
+
+
 def generate_dataset(
     out_dir,
     train_frames: int,
@@ -173,29 +201,7 @@ def generate_dataset(
     if train_frames:
         _write_mug_handle(out_dir, train_frames, opts.frames_per_scene)
     seconds = time.perf_counter() - start
-    fps = opts.frames_per_scene
-    manifest = {
-        "format": FORMAT,
-        **recorded,
-        "camera_intrinsics": intr.as_dict(),
-        "counts": {
-            "train_frames": train_frames,
-            "test_frames": test_frames,
-            "train_scenes": -(-train_frames // fps),
-            "test_scenes": -(-test_frames // fps),
-            "train_instances": len(pools["train"]),
-            "test_instances": len(pools["test"]),
-            "distractor_models": len(pools["distractor"]),
-            "frames_written": status["written"],
-            "frames_skipped": status["skipped"],
-        },
-        "versions": _versions(),
-        "timing": {
-            "seconds": round(seconds, 3),
-            "workers": int(workers),
-            "frames_per_second": round(status["written"] / seconds, 3) if status["written"] else None,
-        },
-    }
+    manifest = _manifest(recorded, intr, opts, pools, (train_frames, test_frames), status, seconds, workers)
     writer.write_json(manifest_path, manifest)
     log.info("synth: %d frames written, %d skipped in %.1f s", status["written"], status["skipped"], seconds)
     return manifest
