@@ -59,75 +59,103 @@ def apply_sensor(
     ``rng``. Works in float32, far finer than the 1 mm output step.
     """
     height, width = depth.shape
-    f32 = np.float32
-    z = np.asarray(depth).astype(f32)  # the working copy
+    z = np.asarray(depth).astype(np.float32)  # the working copy
     valid = z > 0
     if options.edge_artifacts:
-        edge = valid & _jumps(z)
-        ey, ex = np.nonzero(edge)
-        u = rng.random(len(ey))
-        here = z[ey, ex]
-        # The farthest 4-neighbour (the image border repeats the edge pixel).
-        far = np.maximum(
-            np.maximum(z[np.maximum(ey - 1, 0), ex], z[np.minimum(ey + 1, height - 1), ex]),
-            np.maximum(z[ey, np.maximum(ex - 1, 0)], z[ey, np.minimum(ex + 1, width - 1)]),
-        )
-        flying = np.flatnonzero((u < 0.25) & (far > here))
-        mix = rng.uniform(0.1, 0.9, size=len(flying))
-        moved = here.copy()
-        moved[flying] += mix * (far[flying] - here[flying])
-        moved[(u >= 0.25) & (u < 0.55)] = 0.0
-        z[ey, ex] = moved
+        _edge_artifacts(z, valid, rng)
     z = z.reshape(-1)
     if options.grazing_dropout:
-        # |cos| between surface normal and ray; only pixels below 0.3 can drop out.
-        d = directions.reshape(height, width, 3)
-        n = [normal[..., k].astype(f32, copy=False) for k in range(3)]
-        e = [d[..., k].astype(f32, copy=False) for k in range(3)]
-        dot = n[0] * e[0]
-        dot += n[1] * e[1]
-        dot += n[2] * e[2]
-        dot *= dot
-        norms = n[0] * n[0]
-        norms += n[1] * n[1]
-        norms += n[2] * n[2]
-        norms *= _squared_lengths(directions, e)
-        candidates = np.flatnonzero(valid.reshape(-1) & (dot.reshape(-1) < f32(0.09) * norms.reshape(-1)))
-        cos = np.sqrt(dot.reshape(-1)[candidates]) / (np.sqrt(norms.reshape(-1)[candidates]) + f32(1e-12))
-        p = np.clip((0.3 - cos) / 0.25, 0.0, 1.0) * 0.9
-        z[candidates[rng.random(len(candidates)) < p]] = 0.0
+        _grazing_dropout(z, valid, normal, directions, rng)
     if options.holes:
-        image = z.reshape(height, width)
-        for _ in range(int(rng.poisson(options.mean_holes))):
-            cy, cx = rng.uniform(0, height), rng.uniform(0, width)
-            ry, rx = rng.uniform(2, 12, size=2) * (height / 480.0)
-            y0, y1 = int(max(0, cy - ry)), int(min(height, cy + ry + 1))
-            x0, x1 = int(max(0, cx - rx)), int(min(width, cx + rx + 1))
-            yy, xx = np.mgrid[y0:y1, x0:x1]
-            blob = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0
-            image[y0:y1, x0:x1][blob] = 0.0
+        _holes(z.reshape(height, width), options.mean_holes, rng)
     # Dense from here on (most pixels have depth); pixels without depth are masked out at the end.
     has = z > 0
     if options.axial_noise:
-        sigma = z - f32(0.4)
-        sigma *= sigma
-        sigma *= f32(0.0019)
-        sigma += f32(0.0012)  # axial_sigma(z)
-        sigma *= rng.standard_normal(len(z), dtype=f32)
-        z += sigma
+        z += _axial_noise(z, rng)
     with np.errstate(divide="ignore", invalid="ignore"):
         if options.disparity_quantization:
-            focal_baseline = f32(8.0 * fx * options.baseline)  # in 1/8 px
-            disparity = np.divide(focal_baseline, z)
-            np.round(disparity, out=disparity)
-            np.maximum(disparity, f32(1.0), out=disparity)  # at least 1/8 px
-            z = np.divide(focal_baseline, disparity, out=disparity)
-        z *= f32(1000.0)
+            z = _quantize_disparity(z, np.float32(8.0 * fx * options.baseline))  # in 1/8 px
+        z *= np.float32(1000.0)
         np.round(z, out=z)
         np.clip(z, 0, 65535, out=z)
     mm = np.zeros(height * width, np.uint16)
     np.copyto(mm, z, where=has, casting="unsafe")
     return mm.reshape(height, width)
+
+
+def _edge_artifacts(z: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> None:
+    """In place on (H, W) ``z``: at depth jumps, 25 % of the pixels fly towards the farther side and
+    30 % lose their depth."""
+    height, width = z.shape
+    ey, ex = np.nonzero(valid & _jumps(z))
+    u = rng.random(len(ey))
+    here = z[ey, ex]
+    # The farthest 4-neighbour (the image border repeats the edge pixel).
+    far = np.maximum(
+        np.maximum(z[np.maximum(ey - 1, 0), ex], z[np.minimum(ey + 1, height - 1), ex]),
+        np.maximum(z[ey, np.maximum(ex - 1, 0)], z[ey, np.minimum(ex + 1, width - 1)]),
+    )
+    flying = np.flatnonzero((u < 0.25) & (far > here))
+    mix = rng.uniform(0.1, 0.9, size=len(flying))
+    moved = here.copy()
+    moved[flying] += mix * (far[flying] - here[flying])
+    moved[(u >= 0.25) & (u < 0.55)] = 0.0
+    z[ey, ex] = moved
+
+
+def _grazing_dropout(z: np.ndarray, valid: np.ndarray, normal: np.ndarray, directions: np.ndarray,
+                     rng: np.random.Generator) -> None:
+    """In place on flat ``z``: pixels whose |cos| between surface normal and ray is below 0.3 drop
+    out with a probability rising to 0.9."""
+    f32 = np.float32
+    height, width = valid.shape
+    d = directions.reshape(height, width, 3)
+    n = [normal[..., k].astype(f32, copy=False) for k in range(3)]
+    e = [d[..., k].astype(f32, copy=False) for k in range(3)]
+    dot = n[0] * e[0]
+    dot += n[1] * e[1]
+    dot += n[2] * e[2]
+    dot *= dot
+    norms = n[0] * n[0]
+    norms += n[1] * n[1]
+    norms += n[2] * n[2]
+    norms *= _squared_lengths(directions, e)
+    candidates = np.flatnonzero(valid.reshape(-1) & (dot.reshape(-1) < f32(0.09) * norms.reshape(-1)))
+    cos = np.sqrt(dot.reshape(-1)[candidates]) / (np.sqrt(norms.reshape(-1)[candidates]) + f32(1e-12))
+    p = np.clip((0.3 - cos) / 0.25, 0.0, 1.0) * 0.9
+    z[candidates[rng.random(len(candidates)) < p]] = 0.0
+
+
+def _holes(image: np.ndarray, mean_holes: float, rng: np.random.Generator) -> None:
+    """In place on (H, W) ``image``: a Poisson number of elliptic holes, 2-12 px radii at 640x480."""
+    height, width = image.shape
+    for _ in range(int(rng.poisson(mean_holes))):
+        cy, cx = rng.uniform(0, height), rng.uniform(0, width)
+        ry, rx = rng.uniform(2, 12, size=2) * (height / 480.0)
+        y0, y1 = int(max(0, cy - ry)), int(min(height, cy + ry + 1))
+        x0, x1 = int(max(0, cx - rx)), int(min(width, cx + rx + 1))
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        blob = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0
+        image[y0:y1, x0:x1][blob] = 0.0
+
+
+def _axial_noise(z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One normal draw per pixel times :func:`axial_sigma` (computed in float32, in place)."""
+    f32 = np.float32
+    sigma = z - f32(0.4)
+    sigma *= sigma
+    sigma *= f32(0.0019)
+    sigma += f32(0.0012)  # axial_sigma(z)
+    sigma *= rng.standard_normal(len(z), dtype=f32)
+    return sigma
+
+
+def _quantize_disparity(z: np.ndarray, focal_baseline: np.float32) -> np.ndarray:
+    """Depth snapped to whole steps of ``focal_baseline / z`` (1/8-px disparity), at least one step."""
+    disparity = np.divide(focal_baseline, z)
+    np.round(disparity, out=disparity)
+    np.maximum(disparity, np.float32(1.0), out=disparity)  # at least 1/8 px
+    return np.divide(focal_baseline, disparity, out=disparity)
 
 
 _LENGTHS: list = [None, None]  # (directions, |d|^2 as (H, W) float32) of the last read-only directions
