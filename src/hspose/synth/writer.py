@@ -66,9 +66,9 @@ def png_bytes(array: np.ndarray, compress_level: int = 3, style: str = "labels")
     ``compress_level`` is the zlib level (0 = stored); ``style`` picks the row filter and zlib
     strategy (:data:`PNG_STYLES`). The bytes depend only on the arguments (and the OpenCV build).
     OpenCV rather than Pillow, or the numpy + zlib encoder hspose had before: on the same synth
-    frames (640x480, level 1, the same filter and strategy), OpenCV took 0.96x the time of that
-    encoder and Pillow 2.69x (``benchmarks/bench_png.py``, 7 interleaved rounds on the shared
-    2-core machine; Pillow cannot choose the row filter), and all three decode to the same arrays.
+    frames (640x480, level 1, the same filter and strategy), OpenCV took 0.96-1.03x the time of
+    that encoder and Pillow 2.66-2.69x (``benchmarks/bench_png.py``, 7 interleaved rounds, three runs
+    on the shared 2-core machine; Pillow cannot choose the row filter); all decode to the same arrays.
     """
     if array.dtype == np.uint16 and array.ndim == 2:
         image = array
