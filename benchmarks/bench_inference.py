@@ -1,13 +1,18 @@
-"""Inference throughput of hspose vs the official forward, side by side in one run.
+"""Inference throughput of hspose against the official forward, side by side in one run.
 
-    python benchmarks/bench_inference.py [--presets A0 D0 E0] [--batches 1 32] [--rounds 3]
+    python benchmarks/bench_inference.py [--presets A0 D0 E0] [--batches 1 32] [--rounds 3] [--threads 2]
+                                         [--device cpu|cuda] [--with-autograd-baseline] [--no-memory]
 
-For each preset and batch: checks that both implementations give the same poses on the same weights,
-then times them interleaved (official-style, ours, official-style, …) with 2 threads and reports the
-median of the rounds, objects/s and the ratio; the peak memory of each forward (VmHWM above the
-resident memory before it) is measured in a fresh subprocess. The baseline is ``official_style.py``:
-the official inference computation re-implemented literally (see its docstring). Only ratios from
-one run mean anything on a shared machine.
+For each preset and batch: checks that both implementations give the same poses on the same
+weights, then times them interleaved (official, hspose, official, …) and reports the median of
+the rounds, objects/s and the ratio. The baseline is ``official_style.official_forward``, the
+official inference computation re-implemented literally (see its docstring), run under
+``torch.no_grad()`` as any user would run it; hspose runs under ``torch.inference_mode()``.
+``--with-autograd-baseline`` adds the official evaluation script's own setting (autograd on) as a
+separately labelled row. Peak memory of each forward is measured in a fresh process (the resident
+high-water mark above the memory before the call; on a GPU, ``max_memory_allocated``). GFLOP/s
+counts the matrix products of each forward (``torch.utils.flop_counter``), beside a large
+``torch.mm`` at the same thread count. Only ratios from one run mean anything on a shared machine.
 """
 
 from __future__ import annotations
@@ -18,63 +23,60 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads libgom
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import statistics  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from official_style import official_forward  # noqa: E402
+from speed_common import (  # noqa: E402
+    count_flops,
+    cuda_peak_mb,
+    gemm_peak_gflops,
+    interleaved_medians,
+    probe_peak_mb,
+    rss_probe,
+)
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
 
+# official: the baseline under no_grad; official_autograd: the official evaluation script as shipped.
+IMPLEMENTATIONS = ("official", "hspose", "official_autograd")
 
-def make_inputs(batch, seed=0):
+
+def make_inputs(batch, device="cpu", seed=0):
     g = torch.Generator().manual_seed(seed)
     points = torch.randn(batch, 1028, 3, generator=g) * torch.tensor([0.06, 0.1, 0.06]) + torch.tensor([0, 0, 0.8])
-    return points, torch.randint(0, 6, (batch,), generator=g)
+    return points.to(device), torch.randint(0, 6, (batch,), generator=g).to(device)
 
 
-def run_ours(model, points, category):
-    with torch.inference_mode():
-        return model(points, category, generator=torch.Generator().manual_seed(0))
+def runner(impl, model, points, category):
+    def run():
+        generator = torch.Generator().manual_seed(0)
+        if impl == "hspose":
+            with torch.inference_mode():
+                return model(points, category, generator=generator)
+        if impl == "official":
+            with torch.no_grad():
+                return official_forward(model, points, category, generator)
+        return official_forward(model, points, category, generator)
+
+    return run
 
 
-def run_official(model, points, category):
-    return official_forward(model, points, category, torch.Generator().manual_seed(0))
+def build(preset, device):
+    torch.manual_seed(0)
+    return HSPose(HSPoseConfig.preset(preset)).to(device).eval()
 
 
-_MEMORY_PROBE = """
-import sys, torch
-sys.path.insert(0, {here!r})
-torch.set_num_threads(2)
-from bench_inference import HSPose, HSPoseConfig, make_inputs, {runner}
-
-def status(key):
-    for line in open("/proc/self/status"):
-        if line.startswith(key):
-            return int(line.split()[1])
-
-model = HSPose(HSPoseConfig.preset({preset!r})).eval()
-points, category = make_inputs({batch})
-# Linux keeps the parent's RSS high-water mark across fork/exec: reset it (clear_refs 5),
-# so the peak below is this process's own.
-open("/proc/self/clear_refs", "w").write("5")
-before = status("VmRSS:")
-{runner}(model, points, category)
-print(status("VmHWM:") - before)
-"""
-
-
-def peak_memory_mb(preset, batch, impl):
-    """Peak resident memory of one forward above the process's resident memory before it (MB)."""
-    runner = "run_ours" if impl == "ours" else "run_official"
-    code = _MEMORY_PROBE.format(here=str(Path(__file__).parent), runner=runner, preset=preset, batch=batch)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return int(out.stdout.strip().splitlines()[-1]) / 1024
+def probe_memory(args) -> None:
+    """Child process: the peak memory of one forward of ``args.impl`` (printed on the last line)."""
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    model = build(args.presets[0], device)
+    run = runner(args.impl, model, *make_inputs(args.batches[0], device))
+    print(cuda_peak_mb(run, device) if device.type == "cuda" else rss_probe(run))
 
 
 def main(argv=None):
@@ -83,39 +85,59 @@ def main(argv=None):
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 32])
     parser.add_argument("--rounds", type=int, default=3, help="timed rounds per implementation (median)")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--with-autograd-baseline", action="store_true",
+                        help="also time the official forward with autograd on (its own row)")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
     parser.add_argument("--json", help="also write the results here")
+    parser.add_argument("--probe-memory", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--impl", default="hspose", choices=IMPLEMENTATIONS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.probe_memory:
+        return probe_memory(args)
     torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    impls = IMPLEMENTATIONS if args.with_autograd_baseline else IMPLEMENTATIONS[:2]
+    peak = gemm_peak_gflops(device)
+    print(f"torch {torch.__version__}, device {device}, {args.threads} threads, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, median of {args.rounds} interleaved rounds")
+    print(f"GEMM peak (4096² float32 torch.mm): {peak:.0f} GFLOP/s; baseline = official forward under no_grad")
+    print(f"{'preset':6} {'batch':>5} {'baseline':18} {'base obj/s':>10} {'hspose obj/s':>12} {'speed-up':>8} "
+          f"{'base MB':>8} {'hspose MB':>9} {'base GFLOP/s':>12} {'hspose GFLOP/s':>14} {'max |ΔR|':>9}")
     rows = []
-    print(f"torch {torch.__version__}, {args.threads} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
-    print(f"{'preset':6} {'batch':>5} {'official obj/s':>14} {'hspose obj/s':>12} {'speed-up':>8} "
-          f"{'official MB':>11} {'hspose MB':>9} {'max |ΔR|':>9}")
     for preset in args.presets:
-        model = HSPose(HSPoseConfig.preset(preset)).eval()
+        model = build(preset, device)
         for batch in args.batches:
-            points, category = make_inputs(batch)
-            ours, official = run_ours(model, points, category), run_official(model, points, category)
-            diff = float((ours.rotation - official["rotation"].detach()).abs().max())
+            points, category = make_inputs(batch, device)
+            runs = {impl: runner(impl, model, points, category) for impl in impls}
+            ours, official = runs["hspose"](), runs["official"]()
+            diff = float((ours.rotation - official["rotation"]).abs().max())
             # GPV-Pose (position kNN only) agrees tightly; HS-Pose's feature-space kNN can flip
             # near-tied neighbours at float rounding level (see tests/model/test_parity.py).
             limit = 1e-4 if preset == "A0" else 3e-2
             if diff > limit:
                 raise SystemExit(f"{preset} batch {batch}: implementations disagree (max |ΔR| {diff:.2e})")
-            times = {"official": [], "ours": []}
-            for _ in range(args.rounds):
-                for name, fn in (("official", run_official), ("ours", run_ours)):
-                    start = time.perf_counter()
-                    fn(model, points, category)
-                    times[name].append(time.perf_counter() - start)
-            t_off, t_ours = statistics.median(times["official"]), statistics.median(times["ours"])
-            mem = {} if args.no_memory else {k: peak_memory_mb(preset, batch, k) for k in ("official", "ours")}
-            row = dict(preset=preset, batch=batch, official_s=t_off, hspose_s=t_ours, speedup=t_off / t_ours,
-                       official_objects_per_s=batch / t_off, hspose_objects_per_s=batch / t_ours,
-                       official_peak_mb=mem.get("official"), hspose_peak_mb=mem.get("ours"), max_rotation_diff=diff)
-            rows.append(row)
-            print(f"{preset:6} {batch:5d} {batch / t_off:14.2f} {batch / t_ours:12.2f} {t_off / t_ours:7.2f}x "
-                  f"{mem.get('official', float('nan')):11.0f} {mem.get('ours', float('nan')):9.0f} {diff:9.1e}")
+            flops = {impl: count_flops(run) for impl, run in runs.items()}
+            times = interleaved_medians(runs, args.rounds, device)
+            mem = {}
+            if not args.no_memory:
+                common = ["--presets", preset, "--batches", str(batch), "--threads", str(args.threads),
+                          "--device", args.device]
+                mem = {impl: probe_peak_mb(__file__, [*common, "--impl", impl]) for impl in impls}
+            for baseline in impls[:1] + impls[2:]:
+                t_base, t_ours = times[baseline], times["hspose"]
+                row = dict(preset=preset, batch=batch, device=str(device), threads=args.threads, baseline=baseline,
+                           baseline_s=t_base, hspose_s=t_ours, speedup=t_base / t_ours,
+                           baseline_objects_per_s=batch / t_base, hspose_objects_per_s=batch / t_ours,
+                           baseline_peak_mb=mem.get(baseline), hspose_peak_mb=mem.get("hspose"),
+                           baseline_gflops=flops[baseline] / t_base / 1e9, hspose_gflops=flops["hspose"] / t_ours / 1e9,
+                           gemm_peak_gflops=peak, max_rotation_diff=diff)
+                rows.append(row)
+                label = "no_grad" if baseline == "official" else "autograd on (as shipped)"
+                print(f"{preset:6} {batch:5d} {label:18} {batch / t_base:10.2f} {batch / t_ours:12.2f} "
+                      f"{t_base / t_ours:7.2f}x {mem.get(baseline, float('nan')):8.0f} "
+                      f"{mem.get('hspose', float('nan')):9.0f} {row['baseline_gflops']:12.1f} "
+                      f"{row['hspose_gflops']:14.1f} {diff:9.1e}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return rows

@@ -83,3 +83,29 @@ def test_exact_ties_go_to_the_lower_index():
     for i in range(30):
         copies = sorted(j for j in (i % 10, i % 10 + 10, i % 10 + 20) if j != i)
         assert idx[0, i].tolist() == copies
+
+
+def _previous_ranking(x, y=None):
+    # The ranking before the fused baddbmm: expansion, then the index tie-break added last.
+    x = x.double()
+    y = x if y is None else y.double()
+    distance = -2.0 * torch.matmul(x, y.transpose(1, 2)) + (x * x).sum(-1, keepdim=True) + (y * y).sum(-1).unsqueeze(1)
+    scale = (x * x).sum(-1).amax(-1) + (y * y).sum(-1).amax(-1)
+    step = (scale * 1e-13 + 1e-300).view(-1, 1, 1)
+    return distance + torch.arange(distance.shape[-1], dtype=distance.dtype) * step
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fused_ranking_gives_the_same_indices_on_tied_millimetre_clouds(seed):
+    # Depth quantised to whole millimetres, tiled to 1028 points: full of exact distance ties.
+    g = torch.Generator().manual_seed(seed)
+    grid = torch.randint(-40, 41, (2, 300, 3), generator=g).float() / 1000.0
+    points = torch.cat([grid, grid, grid, grid[:, :128]], dim=1)
+    points = points - points.double().mean(1, keepdim=True).float()
+    features = torch.relu(points @ torch.randn(3, 16, generator=g)).round(decimals=2)  # tied features
+    for x in (points, features):
+        eye = torch.eye(x.shape[1], dtype=torch.bool)
+        expected = _previous_ranking(x).masked_fill(eye, float("inf")).topk(20, largest=False).indices
+        assert torch.equal(knn_indices(x, 20), expected)
+    coarse = points[:, ::4]
+    assert torch.equal(nearest_index(points, coarse), _previous_ranking(points, coarse).argmin(-1))

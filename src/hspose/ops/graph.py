@@ -85,8 +85,13 @@ class _GatherRows(torch.autograd.Function):
 def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
     """Copy each fine point's nearest coarse feature: (B, M, C), (B, N) → (B, N, C)."""
     b, m, c = features.shape
-    if torch.compiler.is_exporting() or not (torch.is_grad_enabled() and features.requires_grad):
+    if torch.compiler.is_exporting():
         batch = torch.arange(b, device=features.device).unsqueeze(1)
         return features[batch, nearest]
     flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
-    return _GatherRows.apply(features.reshape(b * m, c), flat).view(b, nearest.shape[1], c)
+    rows = features.reshape(b * m, c)
+    if torch.is_grad_enabled() and features.requires_grad:
+        out = _GatherRows.apply(rows, flat)
+    else:
+        out = rows.index_select(0, flat)  # several times faster than advanced indexing on CPU
+    return out.view(b, nearest.shape[1], c)

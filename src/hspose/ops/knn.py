@@ -29,13 +29,16 @@ def _ranking_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
     """
     x = x.double()
     y = x if y is None else y.double()
-    distance = squared_distances(x, y)
+    xx, yy = (x * x).sum(-1), (y * y).sum(-1)
     # The expansion's rounding error scales with the squared norms, not with the distance: the
     # tie-break step is 1e-13 of the largest squared norm, far above that error (~1e-15 of it)
     # and far below any gap between float32 inputs that are not tied.
-    scale = (x * x).sum(-1).amax(-1) + (y * y).sum(-1).amax(-1)
-    step = (scale * 1e-13 + 1e-300).view(-1, 1, 1)
-    return distance + torch.arange(distance.shape[-1], dtype=distance.dtype, device=distance.device) * step
+    step = (xx.amax(-1) + yy.amax(-1)) * 1e-13 + 1e-300
+    # Candidate j's tie-break is folded into its |y_j|² before the sum, and the product is
+    # accumulated onto the sum in one baddbmm: one pass over the (N, M) matrix instead of four.
+    # Exact ties keep their order: the steps are far above the rounding of every later addition.
+    column = yy + torch.arange(y.shape[1], dtype=y.dtype, device=y.device) * step.unsqueeze(-1)
+    return torch.baddbmm(xx.unsqueeze(-1) + column.unsqueeze(1), x, y.transpose(1, 2), alpha=-2.0)
 
 
 def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:

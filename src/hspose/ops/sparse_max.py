@@ -23,9 +23,9 @@ from torch import Tensor
 
 __all__ = ["kernel_response_max", "gather_max"]
 
-# Floats per chunk of the (rows, k, C) product: small enough to stay in cache on CPU, large enough
-# that the Python loop costs nothing.
-CHUNK_FLOATS = 1 << 20
+# Floats per chunk of the (rows, k, C) product: the product and the gathered rows (2 MB each) stay in
+# the L2 caches of two cores, and the Python loop over chunks costs little.
+CHUNK_FLOATS = 1 << 19
 
 
 def _rows_per_chunk(k: int, channels: int) -> int:
@@ -69,13 +69,17 @@ def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor,
     with torch.no_grad():
         for start in range(0, rows, step):
             stop = min(start + step, rows)
-            theta = (directions[start:stop] @ kernel).relu_()  # (r, k, S·C)
+            theta = directions[start:stop] @ kernel  # (r, k, S·C)
             if support is not None:
-                theta.mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
+                theta.relu_().mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
             if keep_winner:
                 out[start:stop], winner[start:stop] = _max_and_winner(theta)
             else:
                 torch.amax(theta, dim=1, out=out[start:stop])
+    if support is None:
+        # Surface layer: relu is monotone, so max_j relu(d_j·K) = relu(max_j d_j·K) — one relu per
+        # output instead of one per neighbour. A winner whose value is ≤ 0 gets no gradient either way.
+        out.relu_()
     return out, winner
 
 
