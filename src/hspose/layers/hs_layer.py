@@ -9,13 +9,14 @@ class serves every row of the paper's ablation table; the encoder chooses the ne
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from hspose.layers.graph_conv import GraphConv3d, SurfaceConv3d
 from hspose.layers.split_linear import SplitLinear
 from hspose.ops.graph import neighborhood_max
 
-__all__ = ["CONTEXTS", "global_context", "GlobalContext", "HSLayer", "HSSurfaceLayer"]
+__all__ = ["CONTEXTS", "global_context", "GlobalContext", "HSBlock", "HSLayer", "HSSurfaceLayer"]
 
 CONTEXTS = (None, "orl", "avg", "max")
 
@@ -95,3 +96,28 @@ class HSLayer(_HSBase):
                 context_neighbors: Tensor | None = None) -> Tensor:
         """points (B, N, 3), features (B, N, C_in), neighbors (B, N, k) → (B, N, C_out)."""
         return self._finish(self.graph_conv(points, features, neighbors), features, context_neighbors)
+
+
+class HSBlock:
+    """HS-layer → BatchNorm → ReLU (each optional after the layer): one row of the encoder table.
+
+    A view over modules its owner registers: the encoder keeps them as ``conv{i}`` / ``bn{i}``,
+    the names of every saved and converted checkpoint, so the block holds no parameters itself.
+    """
+
+    def __init__(self, layer: HSLayer | HSSurfaceLayer, norm: nn.BatchNorm1d | None = None, relu: bool = True):
+        self.layer = layer
+        self.norm = norm
+        self.relu = relu
+
+    def __call__(self, points: Tensor, features: Tensor | None, neighbors: Tensor,
+                 context_neighbors: Tensor | None = None) -> Tensor:
+        """points (B, N, 3), features (B, N, C_in) or None for the surface layer → (B, N, C_out)."""
+        if features is None:
+            x = self.layer(points, neighbors, context_neighbors)
+        else:
+            x = self.layer(points, features, neighbors, context_neighbors)
+        if self.norm is not None:
+            # Channel-last BN over (B·N, C): the same statistics as the official bn(x.transpose(1, 2)).
+            x = self.norm(x.reshape(-1, x.shape[-1])).view_as(x)
+        return torch.relu(x) if self.relu else x

@@ -9,9 +9,10 @@
 | pool2 | N / 16 |          | |
 | conv4 | N / 16 | 512      | k clamped to N2 // 8 (8 at 64 points), no BN, no ReLU |
 
-Every neighbourhood is computed once: one position kNN per resolution serves RF-P, ORL and the
-pooling 4-NN (a prefix of it); the official forward runs 14 searches for 9 distinct results.
-Any index can be injected through ``neighbors`` (see :meth:`HSEncoder.forward`).
+Every neighbourhood is computed once (:class:`~hspose.model.neighborhoods.Neighborhoods`): one
+position kNN per resolution serves RF-P, ORL and the pooling 4-NN (a prefix of it); the official
+forward runs 14 searches for 9 distinct results. Any index can be injected through ``neighbors``
+(see :meth:`HSEncoder.forward`).
 """
 
 from __future__ import annotations
@@ -22,11 +23,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from hspose.layers.hs_layer import HSLayer, HSSurfaceLayer
+from hspose.layers.hs_layer import HSBlock, HSLayer, HSSurfaceLayer
 from hspose.layers.pooling import GraphMaxPool
 from hspose.layers.split_linear import Upsampled
+from hspose.model.neighborhoods import Neighborhoods
 from hspose.ops.graph import upsample_nearest
-from hspose.ops.knn import knn_indices, nearest_index
 
 __all__ = ["EncoderFeatures", "HSEncoder", "RECEPTIVE_FIELDS"]
 
@@ -56,11 +57,6 @@ class EncoderFeatures(NamedTuple):
         return torch.cat(
             [self.f0, self.f1, upsample_nearest(torch.cat([self.f2, self.f3], -1), self.upsample1),
              upsample_nearest(self.f4, self.upsample2)], dim=-1)
-
-
-def _batch_norm(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
-    # Channel-last BN over (B·N, C): the same statistics as the official bn(x.transpose(1, 2)).
-    return bn(x.reshape(-1, x.shape[-1])).view_as(x)
 
 
 class HSEncoder(nn.Module):
@@ -97,6 +93,12 @@ class HSEncoder(nn.Module):
         self.bn3 = nn.BatchNorm1d(c3)
         self.pool1 = GraphMaxPool(pool_rate, pool_neighbors)
         self.pool2 = GraphMaxPool(pool_rate, pool_neighbors)
+        # The rows of the encoder table (views over the modules above, whose names checkpoints keep).
+        self.block0 = HSBlock(self.conv0)
+        self.block1 = HSBlock(self.conv1, self.bn1)
+        self.block2 = HSBlock(self.conv2, self.bn2)
+        self.block3 = HSBlock(self.conv3, self.bn3)
+        self.block4 = HSBlock(self.conv4, relu=False)
 
     @property
     def out_channels(self) -> int:
@@ -115,6 +117,36 @@ class HSEncoder(nn.Module):
         sizes = self.level_sizes(num_points)
         clamp = [lambda k: k] + [lambda k, n=n: max(1, min(k, n // 8)) for n in sizes[1:]]
         return [clamp[j](self.num_neighbors) for j in range(3)], [clamp[j](self.context_neighbors) for j in range(3)]
+
+    def _position_widths(self, num_points: int) -> list[int]:
+        """Per level, the widest position neighbourhood a consumer takes (one search serves all)."""
+        rf_k, ctx_k = self.neighbor_counts(num_points)
+        return [max(rf_k[j] if self.receptive_field == "position" or j == 0 else 0,
+                    ctx_k[j] if self.context_mode == "orl" else 0,
+                    self.pool1.num_neighbors if j < 2 else 0) for j in range(3)]
+
+    def _receptive_field(self, hood: Neighborhoods, i: int, level: int, points: Tensor,
+                         features: Tensor | None) -> Tensor:
+        """Layer i's receptive field: RF-P (position) or RF-F (its input features); conv0 has none."""
+        k = self.neighbor_counts(hood.sizes[0])[0][level]
+        if self.receptive_field == "position" or features is None:
+            return hood.position(level, points, k, f"conv{i}_rfp", f"level{level}_xyz")
+        return hood.features(f"conv{i}_rff", features, k)
+
+    def _context(self, hood: Neighborhoods, i: int, level: int, points: Tensor) -> Tensor | None:
+        """Layer i's ORL neighbours (position), or None for the other contexts."""
+        if self.context_mode != "orl":
+            return None
+        k = self.neighbor_counts(hood.sizes[0])[1][level]
+        return hood.position(level, points, k, f"conv{i}_orl", f"level{level}_xyz")
+
+    def _pool(self, hood: Neighborhoods, j: int, level: int, points: Tensor, features: Tensor,
+              generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+        layer = self.pool1 if j == 1 else self.pool2
+        size = hood.sizes[level]
+        near = hood.position(level, points, layer.num_neighbors, f"pool{j}")
+        keep = hood.keep(f"pool{j}_keep", size // layer.rate, lambda: layer.sample_keep(size, generator))
+        return layer(points, features, near, keep)
 
     def min_points(self) -> int:
         """Smallest cloud for which every level has more points than neighbours."""
@@ -144,66 +176,20 @@ class HSEncoder(nn.Module):
                 ``pool1``, ``pool2`` (B, M, 4), ``pool1_keep``, ``pool2_keep`` (M',),
                 ``upsample_nn1``, ``upsample_nn2`` (B, N).
         """
-        given = dict(neighbors or {})
         b, n, _ = points.shape
-        sizes = self.level_sizes(n)
-        rf_k, ctx_k = self.neighbor_counts(n)
-        position_cache: dict[int, Tensor] = {}
-
-        def injected(tag: str, shape: tuple[int, ...]) -> Tensor | None:
-            if tag not in given:
-                return None
-            idx = given[tag].to(device=points.device, dtype=torch.long)
-            if tuple(idx.shape) != shape:
-                raise ValueError(f"injected neighbours {tag!r} have shape {tuple(idx.shape)}, expected {shape}")
-            return idx
-
-        def position(level: int, pts: Tensor, k: int, tags: tuple[str, ...]) -> Tensor:
-            for tag in tags:
-                idx = injected(tag, (b, sizes[level], k))
-                if idx is not None:
-                    return idx
-            if level not in position_cache:
-                widest = max(rf_k[level] if self.receptive_field == "position" or level == 0 else 0,
-                             ctx_k[level] if self.context_mode == "orl" else 0,
-                             self.pool1.num_neighbors if level < 2 else 0, k)
-                position_cache[level] = knn_indices(pts, widest)
-            return position_cache[level][..., :k]
-
-        def receptive(i: int, level: int, pts: Tensor, feats: Tensor) -> Tensor:
-            k = rf_k[level]
-            if self.receptive_field == "position":
-                return position(level, pts, k, (f"conv{i}_rfp", f"level{level}_xyz"))
-            idx = injected(f"conv{i}_rff", (b, sizes[level], k))
-            return idx if idx is not None else knn_indices(feats, k)
-
-        def context(i: int, level: int, pts: Tensor) -> Tensor | None:
-            if self.context_mode != "orl":
-                return None
-            return position(level, pts, ctx_k[level], (f"conv{i}_orl", f"level{level}_xyz"))
-
-        def keep(j: int, m: int) -> Tensor:
-            idx = injected(f"pool{j}_keep", (m // self.pool1.rate,))
-            return idx if idx is not None else self.pool1.sample_keep(m, generator)
-
+        hood = Neighborhoods(b, self.level_sizes(n), self._position_widths(n), neighbors, points.device)
+        rf, ctx, pool = self._receptive_field, self._context, self._pool
         v0 = points
-        f0 = torch.relu(self.conv0(v0, position(0, v0, rf_k[0], ("conv0_rfp", "level0_xyz")), context(0, 0, v0)))
-        f1 = self.conv1(v0, f0, receptive(1, 0, v0, f0), context(1, 0, v0))
-        f1 = torch.relu(_batch_norm(self.bn1, f1))
-
-        pool_k = self.pool1.num_neighbors
-        v1, p1 = self.pool1(v0, f1, position(0, v0, pool_k, ("pool1",)), keep(1, sizes[0]))
-        f2 = torch.relu(_batch_norm(self.bn2, self.conv2(v1, p1, receptive(2, 1, v1, p1), context(2, 1, v1))))
-        f3 = torch.relu(_batch_norm(self.bn3, self.conv3(v1, f2, receptive(3, 1, v1, f2), context(3, 1, v1))))
-
-        v2, p2 = self.pool2(v1, f3, position(1, v1, pool_k, ("pool2",)), keep(2, sizes[1]))
-        f4 = self.conv4(v2, p2, receptive(4, 2, v2, p2), context(4, 2, v2))
-
-        up1 = injected("upsample_nn1", (b, n))
-        up2 = injected("upsample_nn2", (b, n))
+        f0 = self.block0(v0, None, rf(hood, 0, 0, v0, None), ctx(hood, 0, 0, v0))
+        f1 = self.block1(v0, f0, rf(hood, 1, 0, v0, f0), ctx(hood, 1, 0, v0))
+        v1, p1 = pool(hood, 1, 0, v0, f1, generator)
+        f2 = self.block2(v1, p1, rf(hood, 2, 1, v1, p1), ctx(hood, 2, 1, v1))
+        f3 = self.block3(v1, f2, rf(hood, 3, 1, v1, f2), ctx(hood, 3, 1, v1))
+        v2, p2 = pool(hood, 2, 1, v1, f3, generator)
+        f4 = self.block4(v2, p2, rf(hood, 4, 2, v2, p2), ctx(hood, 4, 2, v2))
         return EncoderFeatures(
             f0, f1, f2, f3, f4,
-            up1 if up1 is not None else nearest_index(v0, v1),
-            up2 if up2 is not None else nearest_index(v0, v2),
+            hood.nearest("upsample_nn1", v0, v1),
+            hood.nearest("upsample_nn2", v0, v2),
             f4.amax(dim=1),
         )
