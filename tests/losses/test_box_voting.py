@@ -62,27 +62,9 @@ def test_degenerate_and_masked_faces_are_finite_with_finite_gradients():
 
 def _ground_truth_votes(target, official_offset_sign):
     output = perfect_output(target)
-    normal = box_voting.to_xyz_order(output.aux.face_normal)
-    distance = box_voting.to_xyz_order(output.aux.face_distance)
-    confidence = box_voting.to_xyz_order(output.aux.face_confidence)
     pairs = face_valid_mask(target.symmetry, target.category)
-    return box_voting.box_vote_losses(
-        target.points,
-        normal,
-        distance,
-        confidence,
-        output.axis_y,
-        output.axis_x,
-        output.conf_y,
-        output.conf_x,
-        output.translation,
-        output.size,
-        target.rotation,
-        target.translation,
-        target.size,
-        pairs,
-        official_offset_sign=official_offset_sign,
-    )
+    return box_voting.box_vote_losses(box_voting.face_prediction(output.aux), output, target, pairs,
+                                      official_offset_sign=official_offset_sign)
 
 
 def test_face_terms_vanish_at_ground_truth():
@@ -140,35 +122,22 @@ def test_masked_out_faces_do_not_influence_the_vote_terms():
     target = make_sample([0, 2, 5], num_points=60, seed=4)  # bottle: x, z masked; mug: x masked
     output = perfect_output(target)
 
-    def args(n, d, c):
-        return (
-            target.points,
-            n,
-            d,
-            c,
-            output.axis_y,
-            output.axis_x,
-            output.conf_y,
-            output.conf_x,
-            output.translation,
-            output.size,
-            target.rotation,
-            target.translation,
-            target.size,
-            face_valid_mask(target.symmetry, target.category),
-        )
+    def votes(n, d, c):
+        return box_voting.box_vote_losses(box_voting.FacePrediction(n, d, c), output, target,
+                                          face_valid_mask(target.symmetry, target.category),
+                                          official_offset_sign=True)
 
     normal = box_voting.to_xyz_order(output.aux.face_normal) + 0.05 * torch.randn(
         3, 60, 6, 3, dtype=torch.float64
     )
     distance = box_voting.to_xyz_order(output.aux.face_distance)
     confidence = torch.rand(3, 60, 6, dtype=torch.float64)
-    base = box_voting.box_vote_losses(*args(normal, distance, confidence))
+    base = votes(normal, distance, confidence)
     broken_conf = confidence.clone()
     broken_conf[0, :, [0, 2, 3, 5]] = 0.0  # singular fits on every masked face of the bottle
     broken_conf[2, :, [0, 3]] = 0.0  # and on the mug's x faces
     broken_normal = normal.clone()
     broken_normal[0, :, [0, 2, 3, 5]] = 1e6
-    after = box_voting.box_vote_losses(*args(broken_normal, distance, broken_conf))
+    after = votes(broken_normal, distance, broken_conf)
     for name in base._fields:
         torch.testing.assert_close(getattr(after, name), getattr(base, name))

@@ -52,7 +52,7 @@ def test_every_term_is_zero_at_ground_truth():
 
 def test_official_criterion_is_zero_at_ground_truth_except_the_offset_sign_terms():
     target = make_sample(ALL_CATEGORIES, num_points=80, seed=1)
-    terms = HSPoseCriterion()(perfect_output(target), target)
+    terms = HSPoseCriterion(official_plane_offset=True)(perfect_output(target), target)
     for name, value in terms.items():
         if name not in ("box_vote_translation", "box_vote_size"):  # see hspose.losses.box_voting
             assert abs(float(value)) < 1e-8, name
@@ -62,7 +62,7 @@ def test_official_criterion_is_zero_at_ground_truth_except_the_offset_sign_terms
 def test_y_symmetric_loss_ignores_rotation_about_y(category):
     target = make_sample([category] * 3, num_points=64, seed=5)
     output = _noisy_output(target, seed=6)
-    criterion = HSPoseCriterion()
+    criterion = HSPoseCriterion(official_plane_offset=True)
     base = criterion(output, target)
     for angle in (0.7, 2.0, math.pi):
         turned = target._replace(rotation=target.rotation @ rotation_about_y(angle))
@@ -208,3 +208,22 @@ def test_degenerate_inputs_give_finite_gradients():
         grads = torch.autograd.grad(total, list(leaves.values()), allow_unused=True)
         for name, grad in zip(leaves, grads):
             assert grad is None or torch.isfinite(grad).all(), name
+
+
+def test_criterion_default_plane_offset_is_the_training_default():
+    from hspose.config import LossConfig
+
+    assert HSPoseCriterion().official_plane_offset is LossConfig().official_plane_offset is False
+
+
+def test_term_registry_names_weights_and_official_names():
+    from hspose.losses.criterion import OFFICIAL_LOSS_NAMES, TERMS
+
+    assert tuple(TERMS) == TERM_NAMES and len(set(OFFICIAL_LOSS_NAMES)) == len(TERMS) == 19
+    weight_fields = set(LossWeights.__dataclass_fields__)
+    for name, term in TERMS.items():
+        assert term.name == name and OFFICIAL_LOSS_NAMES[term.official_name] == name
+        assert name in weight_fields or term.weight is not None, name
+    # a zero weight removes exactly that term
+    assert "box_vote_size" not in HSPoseCriterion(LossWeights(box_vote_size=0)).active_terms()
+    assert len(HSPoseCriterion(LossWeights(box_vote_size=0)).active_terms()) == 18

@@ -54,7 +54,7 @@ def test_mapping_covers_every_official_term():
 def test_every_term_matches_official(config, case):
     data = load_case(config, case)
     output, target = _case_inputs(data)
-    terms = HSPoseCriterion()(output, target)
+    terms = HSPoseCriterion(official_plane_offset=True)(output, target)
     assert list(terms) == list(TERM_NAMES)
     errors = {}
     for official, ours in OFFICIAL_LOSS_NAMES.items():
@@ -77,7 +77,7 @@ def test_parity_in_float64_too():
     to64 = lambda x: x.double() if torch.is_floating_point(x) else x  # noqa: E731
     output = PoseOutput(*[to64(v) for v in output[:-1]], AuxOutput(*[to64(v) for v in output.aux]))
     target = PoseSample(*[to64(v) for v in target])
-    terms = HSPoseCriterion()(output, target)
+    terms = HSPoseCriterion(official_plane_offset=True)(output, target)
     for official, ours in OFFICIAL_LOSS_NAMES.items():
         atol = 5e-3 if official in VOTE_TERMS else 1e-4
         assert abs(float(terms[ours]) - float(data[f"loss__{official}"])) <= atol, official

@@ -35,10 +35,13 @@ from torch import Tensor
 
 from hspose.geometry.rotation import orthogonalize_axes
 from hspose.losses._common import canonical_points
+from hspose.structures import AuxOutput, PoseOutput, PoseSample
 
 __all__ = [
     "XYZ_FROM_OFFICIAL",
     "to_xyz_order",
+    "FacePrediction",
+    "face_prediction",
     "FaceTargets",
     "face_targets",
     "face_normal_loss",
@@ -62,6 +65,20 @@ _MIN_TOTAL_WEIGHT = 1e-12
 def to_xyz_order(face_tensor: Tensor) -> Tensor:
     """Reorder dim 2 of a (B, N, 6, ...) face tensor from the official order to x+, y+, z+, x−, y−, z−."""
     return face_tensor[:, :, list(XYZ_FROM_OFFICIAL)]
+
+
+class FacePrediction(NamedTuple):
+    """The face head's per-point outputs in xyz face order (x+, y+, z+, x−, y−, z−)."""
+
+    normal: Tensor  # (B, N, 6, 3) unit normals
+    distance: Tensor  # (B, N, 6)
+    confidence: Tensor  # (B, N, 6) in (0, 1)
+
+
+def face_prediction(aux: AuxOutput) -> FacePrediction:
+    """The model's training-branch outputs (official face order) as a :class:`FacePrediction`."""
+    return FacePrediction(to_xyz_order(aux.face_normal), to_xyz_order(aux.face_distance),
+                          to_xyz_order(aux.face_confidence))
 
 
 def _pairs_to_faces(pairs: Tensor) -> Tensor:
@@ -179,29 +196,21 @@ class BoxVotes(NamedTuple):
 
 
 def box_vote_losses(
-    points: Tensor,
-    face_normal: Tensor,
-    face_distance: Tensor,
-    face_confidence: Tensor,
-    axis_y: Tensor,
-    axis_x: Tensor,
-    conf_y: Tensor,
-    conf_x: Tensor,
-    translation: Tensor,
-    size: Tensor,
-    gt_rotation: Tensor,
-    gt_translation: Tensor,
-    gt_size: Tensor,
+    faces: FacePrediction,
+    pose: PoseOutput,
+    target: PoseSample,
     valid_pairs: Tensor,
-    official_offset_sign: bool = True,
+    *,
+    official_offset_sign: bool,
 ) -> BoxVotes:
     """Fit the 6 face planes from the votes and score them against the GT and the predicted pose.
 
     Args:
-        points (B,N,3); face_normal (B,N,6,3), face_distance and face_confidence (B,N,6), all in xyz
-        face order; axis_y, axis_x (B,3); conf_y, conf_x (B,) (detached here); translation (B,3);
-        size (B,3) predicted full extents; gt_rotation (B,3,3); gt_translation, gt_size (B,3);
-        valid_pairs (B,3) bool (mugs' x faces excluded); official_offset_sign: see the module doc.
+        faces: the face head's normals (B,N,6,3), distances and confidences (B,N,6), xyz face order.
+        pose: the predicted axis_y, axis_x (B,3), conf_y, conf_x (B,) (detached here), translation
+            and size (B,3, full extents); other fields are not read.
+        target: the observed points (B,N,3) and the GT rotation (B,3,3), translation and size (B,3).
+        valid_pairs: (B,3) bool (mugs' x faces excluded). official_offset_sign: see the module doc.
     Terms (n = fitted normal flipped to agree with the GT normal m, c its offset, "up"/"down" the
     + and − face of each axis):
         plane: mean_3 |dn − dn_gt|, ``dn_gt = −m (m·t + s_i/2)``;
@@ -211,11 +220,13 @@ def box_vote_losses(
         size: ``|ŝ_i/2 − dist_up| + |ŝ_i/2 − dist_down|``;
         self_consistency: ``mean_3|n_up + n_down|`` plus ``|n_y·n_x|``, ``|n_y·n_z|`` on both sides.
     """
+    points, gt_rotation, gt_translation, gt_size = target.points, target.rotation, target.translation, target.size
+    axis_y, axis_x, translation, size = pose.axis_y, pose.axis_x, pose.translation, pose.size
     batch = points.shape[0]
     scale = 1.0 / (6 * batch)
-    votes = points.unsqueeze(-2) + face_distance.unsqueeze(-1) * face_normal
+    votes = points.unsqueeze(-2) + faces.distance.unsqueeze(-1) * faces.normal
     valid_faces = _pairs_to_faces(valid_pairs)
-    planes = fit_face_planes(votes, face_confidence.detach(), valid_faces)
+    planes = fit_face_planes(votes, faces.confidence.detach(), valid_faces)
     gt_normal = face_targets(points[:, :1], gt_rotation, gt_translation, gt_size).normal  # (B, 6, 3)
 
     flip = (planes.normal * gt_normal).sum(-1) < 0
@@ -229,7 +240,7 @@ def box_vote_losses(
     dn_gt = -gt_normal * ((gt_normal * gt_translation.unsqueeze(-2)).sum(-1) + half_size).unsqueeze(-1)
     plane = _valid_sum((planes.dn - dn_gt).abs().mean(-1), faces_ok) * scale
 
-    new_y, new_x = orthogonalize_axes(axis_y, axis_x, conf_y.detach(), conf_x.detach())
+    new_y, new_x = orthogonalize_axes(axis_y, axis_x, pose.conf_y.detach(), pose.conf_x.detach())
     new_z = torch.cross(new_x, new_y, dim=-1)
     frame = torch.stack([new_x, new_y, new_z], dim=-2)  # rows e_x, e_y, e_z
     rotation = _valid_sum((normal - torch.cat([frame, -frame], dim=-2)).abs().mean(-1), faces_ok) * scale

@@ -4,14 +4,19 @@
 >>> terms = criterion(output, batch)      # {"axis_y_l1": tensor(…), …}, each already weighted
 >>> loss = sum(terms.values())
 
-A term whose weight is 0 is not computed and not returned. :data:`OFFICIAL_LOSS_NAMES` maps the
-official term names (``Rot1`` … ``Prop_sym_rt``) to ours; the default weights are the official
-ones (``config/config.py``), so ``terms[OFFICIAL_LOSS_NAMES[name]]`` equals the official value.
+A term whose weight is 0 is not computed and not returned. Terms live in a registry
+(:data:`TERMS`): each is a function of named inputs (:class:`TermInputs`) registered with its
+official name, so a new term is a :class:`LossWeights` field plus one registered function.
+:data:`OFFICIAL_LOSS_NAMES` maps the official term names (``Rot1`` … ``Prop_sym_rt``) to ours; the
+default weights are the official ones (``config/config.py``), so with
+``official_plane_offset=True`` ``terms[OFFICIAL_LOSS_NAMES[name]]`` equals the official value.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
+from functools import cached_property
 
 from torch import Tensor
 
@@ -20,31 +25,7 @@ from hspose.losses._common import face_valid_mask, rotational_y
 from hspose.losses.geometry import geometric_point_loss
 from hspose.structures import PoseOutput, PoseSample
 
-__all__ = ["LossWeights", "HSPoseCriterion", "OFFICIAL_LOSS_NAMES", "TERM_NAMES"]
-
-OFFICIAL_LOSS_NAMES: dict[str, str] = {
-    "Rot1": "axis_y_l1",
-    "Rot1_cos": "axis_y_cosine",
-    "Rot2": "axis_x_l1",
-    "Rot2_cos": "axis_x_cosine",
-    "Rot_r_a": "axis_orthogonality",
-    "Tran": "translation",
-    "Size": "size_residual",
-    "R_con": "axis_confidence",
-    "recon_per_p": "face_point",
-    "recon_p_f": "face_confidence",
-    "recon_point_vote": "box_vote_plane",
-    "recon_point_r": "box_vote_rotation",
-    "recon_point_t": "box_vote_translation",
-    "recon_point_s": "box_vote_size",
-    "recon_point_self": "box_vote_self",
-    "geo_point": "geometric_point",
-    "Prop_pm": "point_matching",
-    "Prop_sym_recon": "symmetry_reconstruction",
-    "Prop_sym_rt": "symmetry_pose",
-}
-TERM_NAMES: tuple[str, ...] = tuple(OFFICIAL_LOSS_NAMES.values())
-
+__all__ = ["LossWeights", "HSPoseCriterion", "OFFICIAL_LOSS_NAMES", "TERM_NAMES", "TERMS", "Term", "TermInputs"]
 
 @dataclass(frozen=True)
 class LossWeights:
@@ -82,24 +63,178 @@ class LossWeights:
                 raise ValueError(f"LossWeights.{f.name} must be a non-negative number, got {value!r}")
 
 
-_AUX_TERMS = (
-    "face_point",
-    "face_confidence",
-    "box_vote_plane",
-    "box_vote_rotation",
-    "box_vote_translation",
-    "box_vote_size",
-    "box_vote_self",
-    "symmetry_reconstruction",
-    "symmetry_pose",
-)
-_VOTE_TERMS = {
-    "box_vote_plane": "plane",
-    "box_vote_rotation": "rotation",
-    "box_vote_translation": "translation",
-    "box_vote_size": "size",
-    "box_vote_self": "self_consistency",
-}
+class TermInputs:
+    """What the terms read: the prediction, the target and the intermediates several terms share
+    (computed on first use, once per call). A term reads named fields, never positions."""
+
+    def __init__(self, output: PoseOutput, target: PoseSample, official_plane_offset: bool):
+        self.output = output
+        self.target = target
+        self.official_plane_offset = official_plane_offset
+
+    @cached_property
+    def valid_x(self) -> Tensor:
+        """(B,) the x axis is defined (no y-rotational symmetry)."""
+        return ~rotational_y(self.target.symmetry)
+
+    @property
+    def gt_y(self) -> Tensor:
+        return self.target.rotation[..., 1]
+
+    @property
+    def gt_x(self) -> Tensor:
+        return self.target.rotation[..., 0]
+
+    @cached_property
+    def faces(self) -> box_voting.FacePrediction:
+        return box_voting.face_prediction(self.output.aux)
+
+    @cached_property
+    def face_targets(self) -> box_voting.FaceTargets:
+        t = self.target
+        return box_voting.face_targets(t.points, t.rotation, t.translation, t.size)
+
+    @cached_property
+    def face_pairs(self) -> Tensor:
+        """(B, 3) valid face pairs, mugs' x faces excluded."""
+        return face_valid_mask(self.target.symmetry, self.target.category)
+
+    @cached_property
+    def votes(self) -> box_voting.BoxVotes:
+        """All five bbox-voting terms from one plane fit."""
+        return box_voting.box_vote_losses(self.faces, self.output, self.target, self.face_pairs,
+                                          official_offset_sign=self.official_plane_offset)
+
+
+@dataclass(frozen=True)
+class Term:
+    """One loss term: ``value(inputs, weights)`` is already weighted; ``weight(weights)`` > 0 enables it."""
+
+    name: str
+    official_name: str
+    value: Callable[[TermInputs, LossWeights], Tensor]
+    needs_aux: bool = False
+    weight: Callable[[LossWeights], float] | None = None
+
+    def weight_of(self, weights: LossWeights) -> float:
+        return float(self.weight(weights) if self.weight is not None else getattr(weights, self.name))
+
+
+# The registry, in the order terms are returned. A new term: a LossWeights field and one entry here.
+TERMS: dict[str, Term] = {}
+
+
+def _register(name: str, official_name: str, needs_aux: bool = False,
+              weight: Callable[[LossWeights], float] | None = None):
+    def add(fn: Callable[[TermInputs, LossWeights], Tensor]):
+        TERMS[name] = Term(name, official_name, fn, needs_aux, weight)
+        return fn
+    return add
+
+
+@_register("axis_y_l1", "Rot1")
+def _axis_y_l1(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.axis_y_l1 * pose.axis_l1_loss(x.output.axis_y, x.gt_y)
+
+
+@_register("axis_y_cosine", "Rot1_cos")
+def _axis_y_cosine(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.axis_y_cosine * pose.axis_cosine_loss(x.output.axis_y, x.gt_y)
+
+
+@_register("axis_x_l1", "Rot2")
+def _axis_x_l1(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.axis_x_l1 * pose.axis_l1_loss(x.output.axis_x, x.gt_x, x.valid_x)
+
+
+@_register("axis_x_cosine", "Rot2_cos")
+def _axis_x_cosine(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.axis_x_cosine * pose.axis_cosine_loss(x.output.axis_x, x.gt_x, x.valid_x)
+
+
+@_register("axis_orthogonality", "Rot_r_a")
+def _axis_orthogonality(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.axis_orthogonality * pose.axis_orthogonality_loss(x.output.axis_y, x.output.axis_x, x.valid_x)
+
+
+@_register("translation", "Tran")
+def _translation(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.translation * pose.translation_loss(x.output.translation, x.target.translation)
+
+
+@_register("size_residual", "Size")
+def _size_residual(x: TermInputs, w: LossWeights) -> Tensor:
+    return w.size_residual * pose.size_residual_loss(x.output.size_residual, x.target.size - x.target.mean_size)
+
+
+@_register("axis_confidence", "R_con")
+def _axis_confidence(x: TermInputs, w: LossWeights) -> Tensor:
+    o = x.output
+    return w.axis_confidence * pose.axis_confidence_loss(o.axis_y, o.axis_x, x.gt_y, x.gt_x, o.conf_y, o.conf_x,
+                                                         x.valid_x)
+
+
+@_register("face_point", "recon_per_p", needs_aux=True, weight=lambda w: max(w.face_normal, w.face_distance))
+def _face_point(x: TermInputs, w: LossWeights) -> Tensor:
+    value = 0.0
+    if w.face_normal > 0:
+        # The normal term keeps the mugs' x faces (official: only the other face terms drop them).
+        normal_pairs = face_valid_mask(x.target.symmetry, x.target.category, exclude_mug_x=False)
+        value = value + w.face_normal * box_voting.face_normal_loss(x.faces.normal, x.face_targets, normal_pairs)
+    if w.face_distance > 0:
+        value = value + w.face_distance * box_voting.face_distance_loss(x.faces.distance, x.face_targets,
+                                                                         x.face_pairs)
+    return value
+
+
+@_register("face_confidence", "recon_p_f", needs_aux=True)
+def _face_confidence(x: TermInputs, w: LossWeights) -> Tensor:
+    f = x.faces
+    return w.face_confidence * box_voting.face_confidence_loss(f.confidence, f.normal, f.distance, x.face_targets,
+                                                               x.face_pairs)
+
+
+def _vote_term(name: str, official_name: str, field: str) -> None:
+    _register(name, official_name, needs_aux=True)(lambda x, w: getattr(w, name) * getattr(x.votes, field))
+
+
+_vote_term("box_vote_plane", "recon_point_vote", "plane")
+_vote_term("box_vote_rotation", "recon_point_r", "rotation")
+_vote_term("box_vote_translation", "recon_point_t", "translation")
+_vote_term("box_vote_size", "recon_point_s", "size")
+_vote_term("box_vote_self", "recon_point_self", "self_consistency")
+
+
+@_register("geometric_point", "geo_point")
+def _geometric_point(x: TermInputs, w: LossWeights) -> Tensor:
+    o, t = x.output, x.target
+    return w.geometric_point * geometric_point_loss(t.points, o.axis_y, o.axis_x, o.translation, t.rotation,
+                                                    t.translation, x.valid_x)
+
+
+@_register("point_matching", "Prop_pm")
+def _point_matching(x: TermInputs, w: LossWeights) -> Tensor:
+    o, t = x.output, x.target
+    return w.point_matching * symmetry.point_matching_loss(t.points, o.axis_y, o.axis_x, o.conf_y, o.conf_x,
+                                                           o.translation, t.rotation, t.translation, t.symmetry)
+
+
+@_register("symmetry_reconstruction", "Prop_sym_recon", needs_aux=True)
+def _symmetry_reconstruction(x: TermInputs, w: LossWeights) -> Tensor:
+    t = x.target
+    return w.symmetry_reconstruction * symmetry.symmetry_reconstruction_loss(
+        t.points, x.output.aux.recon, t.rotation, t.translation, t.symmetry)
+
+
+@_register("symmetry_pose", "Prop_sym_rt", needs_aux=True)
+def _symmetry_pose(x: TermInputs, w: LossWeights) -> Tensor:
+    o, t = x.output, x.target
+    return w.symmetry_pose * symmetry.symmetry_pose_loss(t.points, o.aux.recon, o.axis_y, o.axis_x, o.translation,
+                                                         t.symmetry)
+
+
+OFFICIAL_LOSS_NAMES: dict[str, str] = {term.official_name: name for name, term in TERMS.items()}
+TERM_NAMES: tuple[str, ...] = tuple(TERMS)
 
 
 class HSPoseCriterion:
@@ -109,129 +244,22 @@ class HSPoseCriterion:
         self,
         weights: LossWeights = LossWeights(),
         *,  # noqa: B008 (frozen dataclass)
-        official_plane_offset: bool = True,
+        official_plane_offset: bool = False,
     ) -> None:
         self.weights = weights
-        # True reproduces the official voting distance (see hspose.losses.box_voting); False fixes it.
+        # False (the default, as in training) scores the votes with the plane offset that belongs
+        # to the fitted normal; True reproduces the official sign slip (hspose.losses.box_voting),
+        # needed only to match the official code's recorded loss values.
         self.official_plane_offset = official_plane_offset
 
-    def _weight(self, name: str) -> float:
-        if name == "face_point":
-            return max(self.weights.face_normal, self.weights.face_distance)
-        return float(getattr(self.weights, name))
-
     def active_terms(self) -> tuple[str, ...]:
-        return tuple(name for name in TERM_NAMES if self._weight(name) > 0)
+        return tuple(name for name, term in TERMS.items() if term.weight_of(self.weights) > 0)
 
     def __call__(self, output: PoseOutput, target: PoseSample) -> dict[str, Tensor]:
-        w = self.weights
-        active = set(self.active_terms())
-        _check_batch(output, target, needs_aux=bool(active & set(_AUX_TERMS)))
-        sym = target.symmetry
-        valid_x = ~rotational_y(sym)
-        gt_y, gt_x = target.rotation[..., 1], target.rotation[..., 0]
-        terms: dict[str, Tensor] = {}
-
-        if "axis_y_l1" in active:
-            terms["axis_y_l1"] = w.axis_y_l1 * pose.axis_l1_loss(output.axis_y, gt_y)
-        if "axis_y_cosine" in active:
-            terms["axis_y_cosine"] = w.axis_y_cosine * pose.axis_cosine_loss(output.axis_y, gt_y)
-        if "axis_x_l1" in active:
-            terms["axis_x_l1"] = w.axis_x_l1 * pose.axis_l1_loss(output.axis_x, gt_x, valid_x)
-        if "axis_x_cosine" in active:
-            terms["axis_x_cosine"] = w.axis_x_cosine * pose.axis_cosine_loss(output.axis_x, gt_x, valid_x)
-        if "axis_orthogonality" in active:
-            terms["axis_orthogonality"] = w.axis_orthogonality * pose.axis_orthogonality_loss(
-                output.axis_y, output.axis_x, valid_x
-            )
-        if "translation" in active:
-            terms["translation"] = w.translation * pose.translation_loss(
-                output.translation, target.translation
-            )
-        if "size_residual" in active:
-            terms["size_residual"] = w.size_residual * pose.size_residual_loss(
-                output.size_residual, target.size - target.mean_size
-            )
-        if "axis_confidence" in active:
-            terms["axis_confidence"] = w.axis_confidence * pose.axis_confidence_loss(
-                output.axis_y, output.axis_x, gt_y, gt_x, output.conf_y, output.conf_x, valid_x
-            )
-
-        if active & {"face_point", "face_confidence"} or active & set(_VOTE_TERMS):
-            aux = output.aux
-            normal = box_voting.to_xyz_order(aux.face_normal)
-            distance = box_voting.to_xyz_order(aux.face_distance)
-            confidence = box_voting.to_xyz_order(aux.face_confidence)
-            pairs = face_valid_mask(sym, target.category)
-            faces = box_voting.face_targets(target.points, target.rotation, target.translation, target.size)
-            if "face_point" in active:
-                value = 0.0
-                if w.face_normal > 0:
-                    normal_pairs = face_valid_mask(sym, target.category, exclude_mug_x=False)
-                    value = value + w.face_normal * box_voting.face_normal_loss(normal, faces, normal_pairs)
-                if w.face_distance > 0:
-                    value = value + w.face_distance * box_voting.face_distance_loss(distance, faces, pairs)
-                terms["face_point"] = value
-            if "face_confidence" in active:
-                terms["face_confidence"] = w.face_confidence * box_voting.face_confidence_loss(
-                    confidence, normal, distance, faces, pairs
-                )
-            if active & set(_VOTE_TERMS):
-                votes = box_voting.box_vote_losses(
-                    target.points,
-                    normal,
-                    distance,
-                    confidence,
-                    output.axis_y,
-                    output.axis_x,
-                    output.conf_y,
-                    output.conf_x,
-                    output.translation,
-                    output.size,
-                    target.rotation,
-                    target.translation,
-                    target.size,
-                    pairs,
-                    official_offset_sign=self.official_plane_offset,
-                )
-                for name, field in _VOTE_TERMS.items():
-                    if name in active:
-                        terms[name] = getattr(w, name) * getattr(votes, field)
-
-        if "geometric_point" in active:
-            terms["geometric_point"] = w.geometric_point * geometric_point_loss(
-                target.points,
-                output.axis_y,
-                output.axis_x,
-                output.translation,
-                target.rotation,
-                target.translation,
-                valid_x,
-            )
-        if "point_matching" in active:
-            terms["point_matching"] = w.point_matching * symmetry.point_matching_loss(
-                target.points,
-                output.axis_y,
-                output.axis_x,
-                output.conf_y,
-                output.conf_x,
-                output.translation,
-                target.rotation,
-                target.translation,
-                sym,
-            )
-        if "symmetry_reconstruction" in active:
-            terms["symmetry_reconstruction"] = (
-                w.symmetry_reconstruction
-                * symmetry.symmetry_reconstruction_loss(
-                    target.points, output.aux.recon, target.rotation, target.translation, sym
-                )
-            )
-        if "symmetry_pose" in active:
-            terms["symmetry_pose"] = w.symmetry_pose * symmetry.symmetry_pose_loss(
-                target.points, output.aux.recon, output.axis_y, output.axis_x, output.translation, sym
-            )
-        return {name: terms[name] for name in TERM_NAMES if name in terms}
+        active = self.active_terms()
+        _check_batch(output, target, needs_aux=any(TERMS[name].needs_aux for name in active))
+        inputs = TermInputs(output, target, self.official_plane_offset)
+        return {name: TERMS[name].value(inputs, self.weights) for name in active}
 
 
 def _check_batch(output: PoseOutput, target: PoseSample, needs_aux: bool) -> None:

@@ -219,4 +219,5 @@ class HSPose(nn.Module):
                 face_distance=face[..., 18:24],
                 face_confidence=torch.sigmoid(face[..., 24:30]),
             )
-        return PoseOutput(axis_y, axis_x, conf_y, conf_x, translation, size_residual, size, rotation, aux)
+        return PoseOutput(axis_y=axis_y, axis_x=axis_x, conf_y=conf_y, conf_x=conf_x, translation=translation,
+                          size_residual=size_residual, size=size, rotation=rotation, aux=aux)
