@@ -5,7 +5,8 @@
                                      [--data runs/demo/data]
 
 One step is what a training iteration costs before the optimiser: the train-mode forward with
-the training heads, every loss term of ``HSPoseCriterion`` summed, and the backward. The
+the training heads (under ``torch.autocast`` with ``--dtype bfloat16``), every loss term of
+``HSPoseCriterion`` summed in float32, and the backward. The
 official-cost step is the same with the forward of ``official_style.official_train_forward``
 (the official code's cost structure: 14 kNN searches, materialised (B, N, k, S·C) tensors, every
 head at full resolution on the 1286-channel feature, BatchNorm on transposes) on the same weights,
@@ -45,7 +46,7 @@ from speed_common import (  # noqa: E402
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.losses.criterion import HSPoseCriterion  # noqa: E402
-from hspose.structures import PoseSample  # noqa: E402
+from hspose.structures import AuxOutput, PoseOutput, PoseSample  # noqa: E402
 
 IMPLEMENTATIONS = ("official", "hspose")
 
@@ -70,6 +71,11 @@ def _to(sample: PoseSample, device: torch.device) -> PoseSample:
     return PoseSample(*(t.to(device) for t in sample))
 
 
+def _float(output: PoseOutput) -> PoseOutput:
+    aux = None if output.aux is None else AuxOutput(*(t.float() for t in output.aux))
+    return PoseOutput(*(t.float() for t in output[:-1]), aux=aux)
+
+
 def make_step(impl: str, model: HSPose, criterion: HSPoseCriterion, batch: PoseSample, dtype: torch.dtype):
     """A closure running one training step (zero grads, forward, criterion, backward); returns the loss."""
     device = batch.points.device
@@ -86,7 +92,8 @@ def make_step(impl: str, model: HSPose, criterion: HSPoseCriterion, batch: PoseS
                 output = official_train_forward(model, batch.points, batch.category, generator)
             else:
                 output = model(batch.points, batch.category, generator=generator)
-            loss = torch.stack(list(criterion(output, batch).values())).float().sum()
+        # The losses in float32, outside autocast (mixed-precision practice; both steps alike).
+        loss = torch.stack(list(criterion(_float(output), batch).values())).sum()
         loss.backward()
         return loss.detach()
 
@@ -130,7 +137,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
-                        help="bfloat16: forward and criterion under torch.autocast")
+                        help="bfloat16: the forward under torch.autocast, the losses in float32")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
     parser.add_argument("--data", default=None, help="prepared synthetic root: also time the DataLoader")
     parser.add_argument("--json", help="also write the results here")

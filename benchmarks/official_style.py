@@ -132,7 +132,8 @@ def _official_features(model: HSPose, points, category, generator):
     up2 = _gather(fm2, nn1).squeeze(2)
     up3 = _gather(fm3, nn1).squeeze(2)
     up4 = _gather(fm4, nn2).squeeze(2)
-    one_hot = torch.zeros(points.shape[0], cfg.num_categories).scatter_(1, category.view(-1, 1), 1)
+    one_hot = torch.zeros(points.shape[0], cfg.num_categories, device=points.device)
+    one_hot = one_hot.scatter_(1, category.view(-1, 1), 1)
     one_hot = one_hot.unsqueeze(1).repeat(1, points.shape[1], 1)
     feat = torch.cat([fm0, fm1, up2, up3, up4, one_hot], dim=2).transpose(1, 2)
     return feat, fm4.max(dim=1)[0], v, centroid

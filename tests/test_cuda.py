@@ -23,7 +23,7 @@ def test_forward_on_gpu_matches_cpu():
 
 def test_training_step_on_gpu_with_bf16(tmp_path):
     from hspose.losses.criterion import HSPoseCriterion
-    from hspose.structures import PoseSample
+    from hspose.structures import AuxOutput, PoseOutput, PoseSample
 
     model = HSPose(HSPoseConfig.preset("D0")).cuda().train()
     b = 4
@@ -33,7 +33,58 @@ def test_training_step_on_gpu_with_bf16(tmp_path):
                         torch.full((b, 3), 0.1).cuda(), torch.zeros(b, 4).cuda(), torch.zeros(b, 0, 3).cuda())
     with torch.autocast("cuda", dtype=torch.bfloat16):
         output = model(points, target.category, generator=torch.Generator().manual_seed(0))
+    # the losses in float32, as mixed-precision training computes them
+    output = PoseOutput(*(t.float() for t in output[:-1]), aux=AuxOutput(*(t.float() for t in output.aux)))
     loss = torch.stack(list(HSPoseCriterion()(output, target).values())).sum()
     loss.backward()
     assert torch.isfinite(loss)
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def test_training_kernels_on_gpu_match_cpu():
+    from hspose.ops.graph import neighbor_directions, upsample_nearest
+    from hspose.ops.knn import knn_indices
+    from hspose.ops.sparse_max import gather_max, kernel_response_max
+
+    g = torch.Generator().manual_seed(0)
+    idx = knn_indices(torch.randn(2, 200, 8, generator=g, dtype=torch.float64), 10)
+    directions = neighbor_directions(torch.randn(2, 200, 3, generator=g, dtype=torch.float64), idx)
+    kernel = torch.nn.functional.normalize(torch.randn(3, 21, generator=g, dtype=torch.float64), dim=0)
+    support = torch.randn(2, 200, 21, generator=g, dtype=torch.float64)
+    nearest = torch.randint(0, 50, (2, 200), generator=g)
+    results = []
+    for device in ("cpu", "cuda"):
+        k, s = kernel.to(device).requires_grad_(), support.to(device).requires_grad_()
+        out = (kernel_response_max(directions.to(device), k, idx.to(device), s).sum()
+               + gather_max(s, idx.to(device)).square().sum() + upsample_nearest(s[:, :50], nearest.to(device)).sum())
+        results.append([t.cpu() for t in (out, *torch.autograd.grad(out, (k, s)))])
+    for a, b in zip(*results):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-10)
+
+
+def test_training_gradients_on_gpu_match_cpu():
+    from hspose.losses.criterion import HSPoseCriterion
+    from hspose.structures import PoseSample
+
+    torch.manual_seed(0)
+    config = HSPoseConfig.preset("D0", encoder_channels=(16, 16, 32, 32, 32), head_hidden=(32, 16, 16),
+                                 head_dropout=0.0)
+    model = HSPose(config).double().train()
+    b = 4
+    g = torch.Generator().manual_seed(1)
+    points = torch.randn(b, 256, 3, generator=g, dtype=torch.float64) * 0.05 + torch.tensor([0.0, 0.0, 0.8],
+                                                                                          dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64).expand(b, 3, 3).contiguous()
+    size = torch.full((b, 3), 0.1, dtype=torch.float64)
+    target = PoseSample(points, torch.tensor([0, 1, 2, 5]), eye, points.mean(1), size, size.clone(),
+                        torch.zeros(b, 4, dtype=torch.float64), torch.zeros(b, 0, 3, dtype=torch.float64))
+    grads = []
+    for device in ("cpu", "cuda"):
+        model.to(device).zero_grad()
+        t = PoseSample(*(x.to(device) for x in target))
+        out = model(t.points, t.category, generator=torch.Generator().manual_seed(0))
+        sum(HSPoseCriterion()(out, t).values()).backward()
+        grads.append({n: p.grad.cpu() for n, p in model.named_parameters()})
+    for name, grad in grads[0].items():
+        scale = float(grad.abs().max())
+        torch.testing.assert_close(grads[1][name], grad, rtol=0, atol=1e-12 + 1e-8 * scale, msg=name)

@@ -112,7 +112,7 @@ class _KernelResponseMax(torch.autograd.Function):
             if ctx.has_support:
                 source = flat_neighbors[start:stop].gather(1, j)  # (r, S·C) winning source row
                 if want_support:
-                    grad_support.scatter_add_(0, source, g * torch.relu(pre))
+                    grad_support.scatter_add_(0, source, (g * torch.relu(pre)).to(grad_support.dtype))
                 g = g * support.gather(0, source)
             if grad_kernel is not None:
                 g = g * (pre > 0)
@@ -172,14 +172,15 @@ class _GatherMax(torch.autograd.Function):
         out, winner = _gather_max_chunks(features, flat_neighbors, keep_winner=True)
         ctx.save_for_backward(flat_neighbors, winner)
         ctx.num_source = features.shape[0]
+        ctx.dtype = features.dtype
         return out
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         flat_neighbors, winner = ctx.saved_tensors
         source = flat_neighbors.gather(1, winner.long())  # (rows, C) winning source row
-        grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1])
-        grad.scatter_add_(0, source, grad_out.contiguous())
+        grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1], dtype=ctx.dtype)
+        grad.scatter_add_(0, source, grad_out.contiguous().to(grad.dtype))
         return grad, None
 
 

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# One prepared GPU check, under 8 minutes on one GPU (every step has its own time limit):
+#   1. tests/test_cuda.py (GPU forward = CPU forward, training kernels on the GPU, a bf16 step);
+#   2. D0 training steps/s at batch 16, fp32 and bf16 (autocast), against the official-cost step;
+#   3. inference objects/s at batch 1 and 32 against the official forward under no_grad.
+# Timings are synchronised (torch.cuda.synchronize around each timed call) and interleaved.
+#
+#     bash benchmarks/gpu_check.sh            # writes runs/gpu_check/*.txt and *.json
+#
+# PYTHON picks the interpreter (default: .venv/bin/python if present, else python); OUT the folder.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if [[ -z "${PYTHON:-}" ]]; then
+    if [[ -x .venv/bin/python ]]; then PYTHON=.venv/bin/python; else PYTHON=python; fi
+fi
+OUT="${OUT:-runs/gpu_check}"
+mkdir -p "$OUT"
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}" OMP_WAIT_POLICY=PASSIVE
+status=0
+
+step() {  # step NAME SECONDS COMMAND...: run with a time limit, log to $OUT/NAME.txt, keep going on failure
+    local name=$1 limit=$2
+    shift 2
+    echo "== $name (limit ${limit}s): $*"
+    if ! timeout "$limit" "$@" 2>&1 | tee "$OUT/$name.txt"; then
+        echo "!! $name failed or ran out of time (see $OUT/$name.txt)"
+        status=1
+    fi
+}
+
+"$PYTHON" - <<'PY' | tee "$OUT/device.txt"
+import torch
+assert torch.cuda.is_available(), "no CUDA device visible to torch"
+p = torch.cuda.get_device_properties(0)
+print(f"torch {torch.__version__}, CUDA {torch.version.cuda}, {p.name}, {p.total_memory / 2**30:.0f} GiB")
+PY
+
+step test_cuda 120 "$PYTHON" -m pytest tests/test_cuda.py -q -p no:cacheprovider
+step train_fp32 100 "$PYTHON" benchmarks/bench_train.py --device cuda --presets D0 --batch 16 --rounds 5 \
+    --dtype float32 --json "$OUT/train_fp32.json"
+step train_bf16 100 "$PYTHON" benchmarks/bench_train.py --device cuda --presets D0 --batch 16 --rounds 5 \
+    --dtype bfloat16 --json "$OUT/train_bf16.json"
+step inference 120 "$PYTHON" benchmarks/bench_inference.py --device cuda --presets D0 --batches 1 32 --rounds 5 \
+    --json "$OUT/inference.json"
+exit $status
