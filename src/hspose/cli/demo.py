@@ -20,6 +20,6 @@ def add_arguments(parser):
 def run(args) -> int:
     from hspose.engine.demo import run_demo
 
-    run_demo(args.out, args.config, train_frames=args.train_frames, test_frames=args.test_frames, seed=args.seed,
-             workers=args.workers, overrides=args.overrides, validate=args.validate)
-    return 0
+    report = run_demo(args.out, args.config, train_frames=args.train_frames, test_frames=args.test_frames,
+                      seed=args.seed, workers=args.workers, overrides=args.overrides, validate=args.validate)
+    return 0 if report is not None else 130

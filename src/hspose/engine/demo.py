@@ -128,9 +128,10 @@ def learning_curve_table(curve_path: Path) -> str | None:
 
 def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 400,
              test_frames: int = 60, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
-             frames_per_scene: int = 5, validate: bool = False) -> Path:
+             frames_per_scene: int = 5, validate: bool = False) -> Path | None:
     """Run the demo into ``out_dir``; ``validate`` trains without the held-out training scenes
-    (:func:`hold_out_scenes`) and draws the learning curve on them: the mode recipes are chosen in."""
+    (:func:`hold_out_scenes`) and draws the learning curve on them: the mode recipes are chosen in.
+    Returns the report's path, or None when training was interrupted (SIGINT/SIGTERM)."""
     from hspose.checkpoint import load_model
     from hspose.data.prepare import prepare
     from hspose.engine.evaluate import evaluate_model, render_overlays
@@ -166,7 +167,10 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     if last is not None and last.name == f"step_{config.train.steps:07d}.pt":
         print(f"already trained: {last}")
     else:
-        train(config, resume=True)
+        result = train(config, resume=True)
+        if result["interrupted"]:
+            print(f"training interrupted at step {result['step']}; re-run the demo to continue it")
+            return None
     timings["train_s"] = time.perf_counter() - start
     checkpoint = latest_checkpoint(train_dir)
 

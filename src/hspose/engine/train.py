@@ -429,15 +429,17 @@ class Trainer:
         """The default hooks, in order; override to add or replace some (see hspose.engine.hooks)."""
         cfg, ecfg = self.config.train, self.config.eval
         hooks: list[HookBase] = [SignalHandler(), ProgressBar()]
+        if self.is_main and cfg.tensorboard:
+            hooks.append(TensorBoardWriter())
         if self.is_main:
-            if cfg.tensorboard:
-                hooks.append(TensorBoardWriter())
             hooks.append(MetricsLogger(cfg.log_every))
-            if ecfg.every:
-                hooks.append(PeriodicValidation(ecfg.every))
-            if ecfg.curve_every:
-                hooks.append(self.build_learning_curve())
-        hooks += [PreciseBatchNorm(cfg.precise_bn_batches), PeriodicCheckpointer(cfg.checkpoint_every)]
+        # precise BN first, so the evaluations of the last step see the model that is saved
+        hooks.append(PreciseBatchNorm(cfg.precise_bn_batches))
+        if self.is_main and ecfg.every:
+            hooks.append(PeriodicValidation(ecfg.every))
+        if self.is_main and ecfg.curve_every:
+            hooks.append(self.build_learning_curve())
+        hooks.append(PeriodicCheckpointer(cfg.checkpoint_every))
         return hooks
 
     def build_learning_curve(self) -> LearningCurve:
