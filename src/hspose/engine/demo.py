@@ -210,6 +210,9 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     report = write_report(eval_dir, result["metrics"], result["box_metrics"], title="hspose demo (synthetic data)",
                           extra_sections=sections, speed=result["speed"])
     print(format_table(result["metrics"], result["box_metrics"], per_category=False))
+    table = learning_curve_table(curve_file)
+    if table:
+        print(f"\nheld-out median errors ({where}):\n{table}")
     print(f"\nreport:      {report}\ncheckpoint:  {checkpoint}\nresults:     {eval_dir / 'results'}\n"
           f"tensorboard: tensorboard --logdir {train_dir / 'tensorboard'}")
     return report
