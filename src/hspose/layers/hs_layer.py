@@ -119,5 +119,7 @@ class HSBlock:
             x = self.layer(points, features, neighbors, context_neighbors)
         if self.norm is not None:
             # Channel-last BN over (B·N, C): the same statistics as the official bn(x.transpose(1, 2)).
+            # Its backward reads its input, never its output, so the ReLU may run in place.
             x = self.norm(x.reshape(-1, x.shape[-1])).view_as(x)
+            return x.relu_() if self.relu else x
         return torch.relu(x) if self.relu else x

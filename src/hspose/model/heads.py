@@ -18,7 +18,8 @@ __all__ = ["PooledRegressionHead", "ReconstructionHead", "BoxFaceHead", "PointML
 
 
 def _bn_relu(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
-    return (bn(x.reshape(-1, x.shape[-1])).view_as(x)).relu()
+    # In place: BatchNorm's backward reads its input, never its output, so the ReLU may overwrite it.
+    return bn(x.reshape(-1, x.shape[-1])).relu_().view_as(x)
 
 
 class PooledRegressionHead(nn.Module):

@@ -96,7 +96,8 @@ class _KernelResponseMax(torch.autograd.Function):
         directions, kernel, flat_neighbors, winner, support = ctx.saved_tensors
         rows, k, _ = directions.shape
         sc = kernel.shape[1]
-        step = _rows_per_chunk(k, 4 * sc)
+        # The backward's temporaries are (rows, S·C), k times smaller than the forward's product.
+        step = _rows_per_chunk(1, 2 * sc)
         grad_kernel = torch.zeros_like(kernel) if ctx.needs_input_grad[1] else None
         want_support = ctx.has_support and ctx.needs_input_grad[3]
         grad_support = torch.zeros_like(support) if want_support else None
