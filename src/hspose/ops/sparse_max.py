@@ -23,9 +23,9 @@ from torch import Tensor
 
 __all__ = ["kernel_response_max", "gather_max"]
 
-# Floats per chunk of the (rows, k, C) product: small enough to stay in cache on CPU, large enough
-# that the Python loop costs nothing.
-CHUNK_FLOATS = 1 << 20
+# Floats per chunk of the (rows, k, C) product: the product and the gathered rows (2 MB each) stay in
+# the L2 caches of two cores, and the Python loop over chunks costs little.
+CHUNK_FLOATS = 1 << 19
 
 
 def _rows_per_chunk(k: int, channels: int) -> int:
@@ -69,13 +69,17 @@ def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor,
     with torch.no_grad():
         for start in range(0, rows, step):
             stop = min(start + step, rows)
-            theta = (directions[start:stop] @ kernel).relu_()  # (r, k, S·C)
+            theta = directions[start:stop] @ kernel  # (r, k, S·C)
             if support is not None:
-                theta.mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
+                theta.relu_().mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
             if keep_winner:
                 out[start:stop], winner[start:stop] = _max_and_winner(theta)
             else:
                 torch.amax(theta, dim=1, out=out[start:stop])
+    if support is None:
+        # Surface layer: relu is monotone, so max_j relu(d_j·K) = relu(max_j d_j·K) — one relu per
+        # output instead of one per neighbour. A winner whose value is ≤ 0 gets no gradient either way.
+        out.relu_()
     return out, winner
 
 
@@ -92,7 +96,8 @@ class _KernelResponseMax(torch.autograd.Function):
         directions, kernel, flat_neighbors, winner, support = ctx.saved_tensors
         rows, k, _ = directions.shape
         sc = kernel.shape[1]
-        step = _rows_per_chunk(k, 4 * sc)
+        # The backward's temporaries are (rows, S·C), k times smaller than the forward's product.
+        step = _rows_per_chunk(1, 2 * sc)
         grad_kernel = torch.zeros_like(kernel) if ctx.needs_input_grad[1] else None
         want_support = ctx.has_support and ctx.needs_input_grad[3]
         grad_support = torch.zeros_like(support) if want_support else None
@@ -108,7 +113,7 @@ class _KernelResponseMax(torch.autograd.Function):
             if ctx.has_support:
                 source = flat_neighbors[start:stop].gather(1, j)  # (r, S·C) winning source row
                 if want_support:
-                    grad_support.scatter_add_(0, source, g * torch.relu(pre))
+                    grad_support.scatter_add_(0, source, (g * torch.relu(pre)).to(grad_support.dtype))
                 g = g * support.gather(0, source)
             if grad_kernel is not None:
                 g = g * (pre > 0)
@@ -168,14 +173,15 @@ class _GatherMax(torch.autograd.Function):
         out, winner = _gather_max_chunks(features, flat_neighbors, keep_winner=True)
         ctx.save_for_backward(flat_neighbors, winner)
         ctx.num_source = features.shape[0]
+        ctx.dtype = features.dtype
         return out
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         flat_neighbors, winner = ctx.saved_tensors
         source = flat_neighbors.gather(1, winner.long())  # (rows, C) winning source row
-        grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1])
-        grad.scatter_add_(0, source, grad_out.contiguous())
+        grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1], dtype=ctx.dtype)
+        grad.scatter_add_(0, source, grad_out.contiguous().to(grad.dtype))
         return grad, None
 
 
