@@ -2,19 +2,24 @@
 # synthetic set within a CPU budget (2 cores, <= 20 minutes including set-up), so that it shows
 # orientation learned; it is not meant to reach the paper's accuracy (docs/results-synthetic.md).
 #
-# A short-budget recipe, not the paper's (configs/real275_*.yaml keep the official one). Each
-# change has a measured reason (benchmarks/study_synthetic.py, issue 13, README "Demo"):
+# A short-budget recipe, not the paper's (configs/real275_*.yaml keep the official one):
 # - optim.betas [0.95, 0.99]: RAdam's variance rectifier scales every step by r_t, which at the
 #   official beta2 = 0.999 is 0.15 at step 50, 0.37 at step 300 and 0.65 at step 1000, a warm-up
-#   longer than this whole run; at 0.99 it is 0.63 at step 100 and 1 from step ~500.
+#   as long as this whole run; at 0.99 it is 0.63 at step 100 and 1 from step ~500.
 # - optim.gradient_centralization false: centralisation strips the uniform-shift direction of
-#   the gradient of every ReLU-fed layer, and the axis heads' last layers must learn exactly such
-#   a shift (the mean object axis); on the single-batch fit and the 400-frame set it halves the
-#   steps to a given axis error.
+#   the gradient of every ReLU-fed layer; the axis heads' last layers must learn such a shift
+#   (the mean object axis). Issue 13 measured it alone halving the steps on the 400-frame set.
+#   Both together, on one fixed batch of 8 training samples (benchmarks/single_batch_fit.py):
+#   median y/x-axis error 5.7°/3.1° at step 280 against 30.0°/5.1° with the official settings.
 # - lr 1e-3 (10x the official, for batch 8 and 1.5k steps instead of batch 16 and 225k), a
 #   50-step linear warm-up, cosine over the last 28 % as official.
 # - data.num_points 512 (paper 1028): half the cost per step; head_dropout 0 (no over-fitting at
 #   this budget); precise BN over 20 batches (the running statistics otherwise lag the weights).
+# Chosen on training samples only (the single batch above, issue 13's runs); `hspose demo
+# --validate` trains without every 5th training scene and draws the curve on those scenes: its run
+# of this recipe was stopped at step 200 for lack of CPU (held-out y 12.8° vs the constant 10.7°).
+# Measured result (README "The demo: orientation learned"): 10°5cm 27.9, 5°5cm 7.4 on the test
+# frames, ~30 min on the shared 2-core machine.
 name: synthetic_demo
 seed: 1677330429
 model:
