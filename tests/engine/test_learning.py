@@ -22,7 +22,7 @@ SHORT_BUDGET = {"optim.betas": "[0.95, 0.99]", "optim.gradient_centralization": 
                 "model.encoder_channels": "[16, 16, 32, 32, 64]", "model.head_hidden": "[64, 32, 32]"}
 NO_AUGMENTATION = {"augment.p_box": 0, "augment.p_pose": 0, "augment.p_cage": 0, "augment.p_stretch": 0}
 FIT_STEPS = 250
-TINY_STEPS = 250
+TINY_STEPS = 300
 
 
 def _precise_bn_on(model, batch, passes=4):
