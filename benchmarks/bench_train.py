@@ -11,9 +11,13 @@ official-cost step is the same with the forward of ``official_style.official_tra
 (the official code's cost structure: 14 kNN searches, materialised (B, N, k, S·C) tensors, every
 head at full resolution on the 1286-channel feature, BatchNorm on transposes) on the same weights,
 batch and criterion. Before timing, both steps are run once from the same state and their losses
-and gradients compared. Timings are the median of interleaved rounds; peak memory is measured per
-step in a fresh process (the resident high-water mark above the memory before the step; on a GPU,
-``max_memory_allocated``). GFLOP/s counts the matrix products of each step
+and gradients compared (Δloss, Δgrad: relative differences of the total loss and of the gradient
+norm). With feature-space neighbours (D0, E0) they differ through near-tied neighbours that the
+official float32 top-k and hspose's float64 ranking order differently; with position neighbours
+only (A0) the gradients agree to a few 1e-3 in float32, and tests/model/test_gradients.py checks
+hspose's gradients against a plain computation in float64. Timings are the median of interleaved
+rounds; peak memory is measured per step in a fresh process (the resident high-water mark above
+the memory before the step; on a GPU, ``max_memory_allocated``). GFLOP/s counts the matrix products of each step
 (``torch.utils.flop_counter``), printed beside a large ``torch.mm`` at the same thread count.
 With ``--data`` (a prepared synthetic root) it also times the DataLoader (2 workers).
 """
