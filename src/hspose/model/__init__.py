@@ -2,5 +2,6 @@
 
 from hspose.model.encoder import EncoderFeatures, HSEncoder
 from hspose.model.hspose import PRESETS, HSPose, HSPoseConfig, assemble_rotation
+from hspose.model.neighborhoods import Neighborhoods
 
-__all__ = ["EncoderFeatures", "HSEncoder", "HSPose", "HSPoseConfig", "PRESETS", "assemble_rotation"]
+__all__ = ["EncoderFeatures", "HSEncoder", "HSPose", "HSPoseConfig", "Neighborhoods", "PRESETS", "assemble_rotation"]

@@ -9,10 +9,13 @@ from hspose.ops.graph import (
     upsample_nearest,
 )
 from hspose.ops.knn import knn_gather, knn_indices, nearest_index, squared_distances
+from hspose.ops.sparse_max import gather_max, kernel_response_max
 
 __all__ = [
     "cloud_centroid",
+    "gather_max",
     "graph_max_pool",
+    "kernel_response_max",
     "knn_gather",
     "knn_indices",
     "nearest_index",
