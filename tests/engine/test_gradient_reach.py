@@ -63,7 +63,7 @@ def test_every_term_is_active_and_finite(setup):
     assert tuple(terms) == TERM_NAMES
     for name, value in terms.items():
         assert torch.isfinite(value) and value.requires_grad, name
-        assert float(value) > 0, f"{name} is exactly 0 on an untrained model"
+        assert float(value.detach()) > 0, f"{name} is exactly 0 on an untrained model"
 
 
 @pytest.mark.parametrize("term", TERM_NAMES)
