@@ -7,7 +7,7 @@ A checkpoint is a ``torch.save`` dict::
      # training checkpoints add: "step", "optimizer", "scheduler", "rng", "config", "git_revision", "seed", ...}
 
 Writes are atomic (temporary file in the same folder, fsync, rename), so a crash or a kill
-never leaves a truncated checkpoint behind; :func:`remove_orphan_temps` clears the temporary
+never leaves a truncated checkpoint behind; :func:`hspose.fileio.remove_orphan_temps` clears the temporary
 files of writes that a SIGKILL interrupted. Since version 2 every checkpoint carries
 ``"checksum"``, a BLAKE2b digest of all its tensors (names, dtypes, shapes and bytes), checked
 on load: flipped bytes inside a weight are an error, not a silently different model. Official
@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import re
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +30,11 @@ from hspose.model.convert import TRAINING_ONLY_PREFIXES, convert_official_state_
 from hspose.model.hspose import HSPose, HSPoseConfig
 
 __all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "is_official_checkpoint",
-           "official_to_checkpoint", "tensor_checksum", "remove_orphan_temps"]
+           "official_to_checkpoint", "tensor_checksum"]
 
 FORMAT = "hspose-checkpoint"
 VERSION = 2  # 2: "checksum"
 # the temporary names of hspose.fileio.atomic_write: ".<name>.<random>.tmp"
-_TEMP_PATTERN = re.compile(r"^\..+\.pt\.[^.]+\.tmp$")
 log = logging.getLogger(__name__)
 
 
@@ -74,19 +72,6 @@ def tensor_checksum(data: dict) -> str:
         digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
         digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return digest.hexdigest()
-
-
-def remove_orphan_temps(folder: str | os.PathLike) -> list[Path]:
-    """Delete the temporary files of checkpoint writes that never finished (a killed process)."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        return []
-    removed = []
-    for path in folder.iterdir():
-        if _TEMP_PATTERN.match(path.name) and path.is_file():
-            path.unlink(missing_ok=True)
-            removed.append(path)
-    return removed
 
 
 def _read(path: Path) -> dict:

@@ -6,9 +6,10 @@ import pytest
 import torch
 from engine_helpers import tiny_overrides
 
-from hspose.checkpoint import load_checkpoint, remove_orphan_temps, save_checkpoint, tensor_checksum
+from hspose.checkpoint import load_checkpoint, save_checkpoint, tensor_checksum
 from hspose.config import load_config
 from hspose.engine.train import Trainer, train
+from hspose.fileio import remove_orphan_temps
 
 
 def _payload():
@@ -57,12 +58,12 @@ def test_version_1_checkpoints_without_checksum_still_load(tmp_path):
 
 
 def test_orphan_temps_are_removed(tmp_path):
-    (tmp_path / ".step_0000004.pt.abc123.tmp").write_bytes(b"x" * 100)
+    (tmp_path / ".step_0000004.pt.abc123de.tmp").write_bytes(b"x" * 100)
     keep = [tmp_path / "step_0000004.pt", tmp_path / "notes.tmp", tmp_path / ".hidden"]
     for p in keep:
         p.write_bytes(b"y")
     removed = remove_orphan_temps(tmp_path)
-    assert [p.name for p in removed] == [".step_0000004.pt.abc123.tmp"]
+    assert [p.name for p in removed] == [".step_0000004.pt.abc123de.tmp"]
     assert all(p.exists() for p in keep)
 
 
@@ -74,13 +75,13 @@ def test_resume_falls_back_to_newest_intact_checkpoint(synthetic_root, tmp_path,
     middle = len(raw) // 2
     raw[middle:middle + 4096] = bytes(b ^ 0x5A for b in raw[middle:middle + 4096])
     newest.write_bytes(bytes(raw))
-    (tmp_path / "checkpoints" / ".step_0000006.pt.zz9.tmp").write_bytes(b"partial")
+    (tmp_path / "checkpoints" / ".step_0000006.pt.zz9zz9zz.tmp").write_bytes(b"partial")
     with caplog.at_level(logging.WARNING, logger="hspose"):
         trainer = Trainer(load_config(None, tiny_overrides(synthetic_root, tmp_path, 6)), resume=True)
     assert trainer.step == 2
     assert "step_0000004.pt" in caplog.text and "resuming from" in caplog.text and "step_0000002.pt" in caplog.text
     trainer.run()
-    assert not (tmp_path / "checkpoints" / ".step_0000006.pt.zz9.tmp").exists()
+    assert not (tmp_path / "checkpoints" / ".step_0000006.pt.zz9zz9zz.tmp").exists()
     assert load_checkpoint(tmp_path / "checkpoints" / "step_0000006.pt")["step"] == 6
 
 

@@ -31,7 +31,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from hspose.categories import symmetry_flags
-from hspose.checkpoint import load_checkpoint, remove_orphan_temps, save_checkpoint
+from hspose.checkpoint import load_checkpoint, save_checkpoint
 from hspose.config import ExperimentConfig, config_to_dict, model_config, save_config
 from hspose.data.augment import Augmenter
 from hspose.data.datasets import MixedDataset, MixedSourceSampler, PoseDataset
@@ -49,6 +49,7 @@ from hspose.engine.hooks import (
 )
 from hspose.engine.optim import build_optimizer
 from hspose.engine.schedule import build_scheduler
+from hspose.fileio import remove_orphan_temps
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
 from hspose.structures import PoseSample
@@ -518,10 +519,7 @@ def training_axes(dataset: MixedDataset) -> tuple[np.ndarray, np.ndarray]:
     """(rotations (n, 3, 3), x-axis defined (n,)) of every training item, read from the index."""
     rotations, valid = [], []
     for part in dataset.datasets:
-        # the instance index (``index`` once the data package keeps it as one object)
-        index = getattr(part, "index", None)
-        rotation = index.rotation if index is not None else part._rotation
-        handle = index.handle if index is not None else part._handle
+        rotation, handle = part.index.rotation, part.index.handle
         symmetric = np.array([symmetry_flags(int(c), bool(h))[0] > 0.5 for c, h in zip(part.categories, handle)],
                              dtype=bool)
         rotations.append(np.asarray(rotation, np.float64))

@@ -51,7 +51,6 @@ NO_LIMIT_SHIFT_CM = 100.0
 
 # bottle, bowl, can (0-based): scored by the y axis alone; a mug only with its handle hidden.
 _Y_SYMMETRIC = (0, 1, 3)
-_MUG = MUG_ID
 
 # name → (kind, degree, shift cm); None means "no limit" (the 360° / 100 cm sentinel).
 SUMMARY_KEYS: dict[str, tuple] = {
@@ -168,7 +167,7 @@ def pose_errors(rt_pred, rt_gt, gt_class, gt_handle_visibility) -> tuple[np.ndar
     """
     r1 = rt_pred[:, :3, :3] / np.cbrt(np.linalg.det(rt_pred[:, :3, :3]))[:, None, None]
     r2 = rt_gt[:, :3, :3] / np.cbrt(np.linalg.det(rt_gt[:, :3, :3]))[:, None, None]
-    y_only = np.isin(gt_class, _Y_SYMMETRIC) | ((gt_class == _MUG) & (gt_handle_visibility == 0))
+    y_only = np.isin(gt_class, _Y_SYMMETRIC) | ((gt_class == MUG_ID) & (gt_handle_visibility == 0))
     y1, y2 = r1[:, :, 1], r2[:, :, 1]
     cos_y = (y1 * y2).sum(-1) / (np.sqrt((y1 * y1).sum(-1)) * np.sqrt((y2 * y2).sum(-1)))
     diag = r1[:, :, 0] * r2[:, :, 0] + r1[:, :, 1] * r2[:, :, 1] + r1[:, :, 2] * r2[:, :, 2]
@@ -395,7 +394,7 @@ def compute_nocs_map(
     n_frames, gt, pred = _stack_frames(frames)
     gt_frame, gt_cls, gt_rt, gt_scale, gt_vis = gt
     pr_frame, pr_cls, pr_rt, pr_scale, pr_score = pred
-    gt_vis = np.where(gt_cls == _MUG, gt_vis, 1)  # the driver forces 1 for non-mugs
+    gt_vis = np.where(gt_cls == MUG_ID, gt_vis, 1)  # the driver forces 1 for non-mugs
 
     # Groups = (frame, category). GT keep their order; predictions go score-descending.
     gt_key = gt_frame * NUM_CATEGORIES + gt_cls
@@ -412,7 +411,7 @@ def compute_nocs_map(
     pi, gi = _pairs(pr_group, gt_group, n_groups)
     p_rows, g_rows = pr_order[pi], gt_order[gi]
     cls = gt_cls[g_rows]
-    symmetric = np.isin(cls, _Y_SYMMETRIC) | ((cls == _MUG) & (gt_vis[g_rows] == 0))
+    symmetric = np.isin(cls, _Y_SYMMETRIC) | ((cls == MUG_ID) & (gt_vis[g_rows] == 0))
     iou_fn = nocs_iou if iou == "nocs" else box_iou
     pair_iou = iou_fn(pr_rt[p_rows], pr_scale[p_rows], gt_rt[g_rows], gt_scale[g_rows], symmetric)
     pair_iou = pair_iou.astype(np.float32)

@@ -9,18 +9,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.categories import category_id
+from hspose.categories import MUG_ID
 
 __all__ = [
-    "MUG",
     "rotational_y",
     "canonical_points",
     "masked_sample_mean",
     "face_valid_mask",
 ]
-
-MUG = category_id("mug")
-
 
 def rotational_y(symmetry: Tensor) -> Tensor:
     """(B,) bool: continuous symmetry about the object y axis (official ``sym[:, 0] == 1``)."""
@@ -51,6 +47,6 @@ def face_valid_mask(symmetry: Tensor, category: Tensor, exclude_mug_x: bool = Tr
     the normal term (official ``obj_ids != 5``), because the handle side is not a box face.
     """
     asym = ~rotational_y(symmetry)
-    x_valid = asym & (category != MUG) if exclude_mug_x else asym
+    x_valid = asym & (category != MUG_ID) if exclude_mug_x else asym
     y_valid = torch.ones_like(asym)
     return torch.stack([x_valid, y_valid, asym], dim=-1)
