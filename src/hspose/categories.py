@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "category_ids",
     "Symmetry",
     "Category",
     "CATEGORIES",
@@ -84,6 +85,23 @@ def category_id(category: int | str) -> int:
                 return c.id
         raise ValueError(f"unknown category {category!r}; known: {', '.join(CATEGORY_NAMES)}")
     raise ValueError(f"category must be an int id or a name, got {type(category).__name__}")
+
+
+def category_ids(categories, count: int) -> np.ndarray:
+    """(count,) int64 ids of ``count`` categories given as names or ids (one name or id for a single
+    object); the error names the bad entry, ``categories[i]``, and a wrong count."""
+    if isinstance(categories, (str, int, np.integer)):
+        categories = [categories]
+    categories = list(categories)
+    if len(categories) != count:
+        raise ValueError(f"got {len(categories)} categories for {count} masks")
+    ids = []
+    for i, c in enumerate(categories):
+        try:
+            ids.append(category_id(c.item() if isinstance(c, np.generic) else c))
+        except ValueError as error:
+            raise ValueError(f"categories[{i}]: {error}") from None
+    return np.asarray(ids, dtype=np.int64)
 
 
 def from_nocs_class_id(class_id: int) -> int:

@@ -32,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from hspose.categories import CATEGORY_NAMES, category_id
+from hspose.categories import CATEGORY_NAMES, category_ids
 from hspose.data.camera import CAMERA25, REAL275, Intrinsics
 from hspose.data.preprocess import NUM_POINTS, frame_object_points
 from hspose.ops.graph import random_subsample
@@ -190,21 +190,6 @@ def _check_masks(masks, shape: tuple[int, int]) -> np.ndarray:
     return masks
 
 
-def _check_categories(categories, count: int) -> np.ndarray:
-    if isinstance(categories, (str, int, np.integer)):
-        categories = [categories]
-    categories = list(categories)
-    if len(categories) != count:
-        raise ValueError(f"got {len(categories)} categories for {count} masks")
-    ids = []
-    for i, c in enumerate(categories):
-        try:
-            ids.append(category_id(c.item() if isinstance(c, np.generic) else c))
-        except ValueError as error:
-            raise ValueError(f"categories[{i}]: {error}") from None
-    return np.asarray(ids, dtype=np.int64)
-
-
 def _check_vector(values, count: int, name: str, width: int | None = None) -> np.ndarray:
     shape = (count,) if width is None else (count, width)
     try:
@@ -339,7 +324,7 @@ class PoseEstimator:
         K = resolve_intrinsics(K)
         masks = _check_masks(masks, depth.shape)
         count = len(masks)
-        category = _check_categories(categories, count)
+        category = category_ids(categories, count)
         scores = np.ones(count) if scores is None else _check_vector(scores, count, "scores")
         if bboxes is not None:
             bboxes = _check_vector(bboxes, count, "bboxes", 4).astype(np.int64)

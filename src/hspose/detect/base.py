@@ -10,7 +10,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from hspose.categories import CATEGORY_NAMES, category_id, from_nocs_class_id
+from hspose.categories import CATEGORY_NAMES, category_ids, from_nocs_class_id
 
 __all__ = [
     "Detections",
@@ -85,15 +85,10 @@ def as_detections(result, shape: tuple[int, int], where: str = "detector") -> De
                              f"soft masks first, e.g. masks > 0.5")
         masks = masks.astype(bool)
     count = len(masks)
-    categories = list(result.categories)
-    if len(categories) != count:
-        raise ValueError(f"{where}: {len(categories)} categories for {count} masks")
-    ids = []
-    for i, c in enumerate(categories):
-        try:
-            ids.append(category_id(c.item() if isinstance(c, np.generic) else c))
-        except ValueError as error:
-            raise ValueError(f"{where}: categories[{i}]: {error}") from None
+    try:
+        ids = category_ids(list(result.categories), count).tolist()
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
     scores = np.ones(count) if result.scores is None else np.asarray(result.scores, dtype=np.float64).reshape(-1)
     if scores.shape != (count,):
         raise ValueError(f"{where}: scores must have shape ({count},), got {scores.shape}")
