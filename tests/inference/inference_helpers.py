@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from hspose import HSPose, HSPoseConfig
+from hspose.checkpoint import save_checkpoint
 from hspose.data.camera import REAL275
 
 SMALL = dict(encoder_channels=(16, 16, 32, 32, 32), head_hidden=(32, 16, 16))
@@ -64,3 +65,10 @@ def small_model(preset="D0", seed=0):
             module.running_mean.copy_(torch.randn(module.num_features, generator=g) * 0.1)
             module.running_var.copy_(torch.rand(module.num_features, generator=g) + 0.5)
     return model
+
+
+def saved_small_model(folder, preset="D0", seed=3):
+    """(model, checkpoint path): :func:`small_model` written as ``folder/model.pt``."""
+    model = small_model(preset, seed)
+    path = save_checkpoint(folder / "model.pt", {"model_config": model.config.to_dict(), "model": model.state_dict()})
+    return model, path

@@ -3,11 +3,10 @@ import pickle
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, small_model
+from inference_helpers import OBJECTS, saved_small_model
 from PIL import Image
 
 from hspose.categories import category_id
-from hspose.checkpoint import save_checkpoint
 from hspose.cli import main
 from hspose.data.camera import REAL275
 from hspose.data.preprocess import bbox_from_mask
@@ -19,9 +18,7 @@ CATEGORIES = [o[0] for o in OBJECTS]
 @pytest.fixture(scope="module")
 def files(tmp_path_factory, scene):
     folder = tmp_path_factory.mktemp("predict")
-    model = small_model("D0", seed=3)
-    checkpoint = save_checkpoint(folder / "model.pt", {"model_config": model.config.to_dict(),
-                                                       "model": model.state_dict()})
+    model, checkpoint = saved_small_model(folder)
     Image.fromarray(scene["depth"]).save(folder / "0000_depth.png")
     ids = np.full(scene["depth"].shape, 255, np.uint8)
     for i, mask in enumerate(scene["masks"]):

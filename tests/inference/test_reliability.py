@@ -9,10 +9,9 @@ import sys
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, small_model
+from inference_helpers import OBJECTS, saved_small_model
 from PIL import Image
 
-from hspose.checkpoint import save_checkpoint
 from hspose.cli import main
 from hspose.data.camera import load_depth, load_depth_input
 from hspose.inference import PoseEstimator
@@ -23,9 +22,7 @@ CATEGORIES = [o[0] for o in OBJECTS]
 @pytest.fixture(scope="module")
 def frame(tmp_path_factory, scene):
     folder = tmp_path_factory.mktemp("reliability")
-    model = small_model("D0", seed=3)
-    checkpoint = save_checkpoint(folder / "model.pt", {"model_config": model.config.to_dict(),
-                                                       "model": model.state_dict()})
+    model, checkpoint = saved_small_model(folder)
     Image.fromarray(scene["depth"]).save(folder / "depth.png")
     ids = np.full(scene["depth"].shape, 255, np.uint8)
     for i, mask in enumerate(scene["masks"]):

@@ -7,10 +7,9 @@ import types
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, render_boxes, rotation_about, small_model
+from inference_helpers import OBJECTS, render_boxes, rotation_about, saved_small_model
 from PIL import Image
 
-from hspose.checkpoint import save_checkpoint
 from hspose.cli import main
 from hspose.data.camera import REAL275
 
@@ -49,9 +48,7 @@ def paint(masks):
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("stream")
-    model = small_model("D0", seed=3)
-    checkpoint = save_checkpoint(root / "model.pt", {"model_config": model.config.to_dict(),
-                                                     "model": model.state_dict()})
+    model, checkpoint = saved_small_model(root)
     (root / "stub_detector.py").write_text(STUB)
     frames = root / "frames"
     frames.mkdir()

@@ -100,6 +100,8 @@ def _find(folder, depth_name, frame, patterns, what):
 
 def _validate(args):
     """Every combination refused before any model is loaded or any work done."""
+    from pathlib import Path
+
     from hspose.cli._outputs import check_writable_file, check_writable_folder
 
     streaming = bool(args.stream or args.realsense)
@@ -133,13 +135,14 @@ def _validate(args):
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames must be at least 1, got {args.max_frames}")
     if args.out:
+        if streaming and Path(args.out).is_file() and Path(args.out).stat().st_size > 0:
+            raise ValueError(f"--out {args.out}: exists and is not empty; a stream never overwrites earlier results, "
+                             f"choose another name or remove it")
         check_writable_file(args.out, "--out")
     if args.viz:
         (check_writable_folder if (args.depth_dir or streaming) else check_writable_file)(args.viz, "--viz")
     if args.record:
         check_writable_folder(args.record, "--record")
-        from pathlib import Path
-
         if any(Path(args.record).glob("*_depth.png")):
             raise ValueError(f"--record {args.record}: already holds a recording; choose a new folder")
 
@@ -189,14 +192,13 @@ def _frame_objects(args, detector, many, depth_path, frame, color):
 
 
 def _run_frames(args, estimator, detector) -> int:
-    import json
     import logging
     from pathlib import Path
 
     from tqdm import tqdm
 
     from hspose.data.camera import load_depth_input
-    from hspose.fileio import atomic_write_bytes
+    from hspose.fileio import atomic_write_json
     from hspose.stream.pipeline import depth_preview, frame_record, overlay, write_png
     from hspose.stream.sources import natural_key, read_color
 
@@ -255,7 +257,7 @@ def _run_frames(args, estimator, detector) -> int:
         payload = {"intrinsics": K.tolist(), "frames": records, "failed": failures}
     else:
         payload = {"intrinsics": K.tolist(), **records[0]}
-    atomic_write_bytes(out, json.dumps(payload, indent=1).encode())
+    atomic_write_json(out, payload, indent=1)
     print(f"wrote {out} ({sum(len(r['objects']) for r in records)} poses in {len(records)} frame(s)"
           + (f"; {len(failures)} frame(s) failed: {', '.join(f['frame'] for f in failures)}" if failures else "") + ")")
     return 1 if failures else 0
@@ -285,10 +287,9 @@ def _display():
 
 def _recorder(folder, source):
     """Wrap a frame source so that each good frame is also saved as a --stream folder pair."""
-    import json
     from pathlib import Path
 
-    from hspose.fileio import atomic_write_bytes
+    from hspose.fileio import atomic_write_json
     from hspose.stream.pipeline import write_png
     from hspose.stream.sources import Frame
 
@@ -299,9 +300,9 @@ def _recorder(folder, source):
         if isinstance(frame, Frame):
             if not camera_written:
                 K = frame.K
-                atomic_write_bytes(folder / "intrinsics.json", json.dumps(
-                    {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": frame.depth.shape[1],
-                     "height": frame.depth.shape[0], "depth_scale": frame.depth_scale}).encode())
+                atomic_write_json(folder / "intrinsics.json", {
+                    "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": frame.depth.shape[1],
+                    "height": frame.depth.shape[0], "depth_scale": frame.depth_scale})
                 camera_written = True
             write_png(folder / f"{frame.name}_color.png", frame.color)
             write_png(folder / f"{frame.name}_depth.png", frame.depth)
@@ -312,7 +313,6 @@ def _run_stream(args, estimator, detector, min_score) -> int:
     import contextlib
     import sys
     from itertools import islice
-    from pathlib import Path
 
     from hspose.stream.pipeline import run_stream
     from hspose.stream.sources import RealSenseSource, folder_frames
@@ -331,9 +331,6 @@ def _run_stream(args, estimator, detector, min_score) -> int:
         frames = folder_frames(args.stream, K, args.depth_scale)
         if args.max_frames is not None:
             frames = islice(frames, args.max_frames)
-    if args.out and Path(args.out).is_file() and Path(args.out).stat().st_size > 0:
-        raise ValueError(f"--out {args.out}: exists and is not empty; a stream never overwrites earlier results, "
-                         f"choose another name or remove it")
     with contextlib.ExitStack() as stack:
         out = stack.enter_context(open(args.out, "w")) if args.out else sys.stdout
         try:

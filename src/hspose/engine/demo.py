@@ -65,11 +65,11 @@ def hold_out_scenes(root: str | Path, every: int = 5) -> tuple[str, str]:
     held = set(scenes[::every])
     if not held or len(held) == len(scenes):
         raise ValueError(f"{root}: {len(scenes)} training scenes cannot be split every {every}")
-    from hspose.fileio import atomic_write_bytes
+    from hspose.fileio import atomic_write_text
 
     for name, keep in ((FIT_LIST, False), (VALIDATION_LIST, True)):
         chosen = [f for f in frames if (f.rsplit("/", 1)[0] in held) == keep]
-        atomic_write_bytes(root / name, ("\n".join(chosen) + "\n").encode())
+        atomic_write_text(root / name, "\n".join(chosen) + "\n")
     return FIT_LIST, VALIDATION_LIST
 
 

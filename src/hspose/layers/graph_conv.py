@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from hspose.ops.graph import neighbor_directions
 from hspose.ops.knn import knn_gather
-from hspose.ops.sparse_max import kernel_response_max
+from hspose.ops.sparse_max import flat_rows, kernel_response_max
 
 __all__ = ["graph_conv_response", "GraphConv3d", "SurfaceConv3d", "SUPPORT_REDUCTIONS"]
 
@@ -68,8 +68,7 @@ def _response_by_neighbor(directions: Tensor, kernel: Tensor, neighbors: Tensor,
     b, n, k, _ = directions.shape
     flat_dirs = directions.reshape(b * n, k, 3)
     if support is not None:
-        offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * n
-        flat_neighbors = (neighbors + offsets).reshape(b * n, k)
+        flat_neighbors = flat_rows(neighbors, n)
         flat_support = support.reshape(b * n, -1)
     response = None
     for j in range(k):

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["kernel_response_max", "gather_max"]
+__all__ = ["kernel_response_max", "gather_max", "flat_rows"]
 
 # Floats per chunk of the (rows, k, C) product: the product and the gathered rows (2 MB each) stay in
 # the L2 caches of two cores, and the Python loop over chunks costs little.
@@ -32,7 +32,7 @@ def _rows_per_chunk(k: int, channels: int) -> int:
     return max(1, CHUNK_FLOATS // (k * channels))
 
 
-def _flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
+def flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
     """(B, N, k) indices into per-cloud rows → (B·N, k) indices into the flattened (B·M) rows."""
     b, n, k = neighbors.shape
     offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * num_source
@@ -141,7 +141,7 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
     if directions.requires_grad:
         raise ValueError("kernel_response_max does not differentiate the neighbour directions")
     flat_support = None if support is None else support.reshape(-1, support.shape[-1])
-    flat = _flat_rows(neighbors, n)
+    flat = flat_rows(neighbors, n)
     flat_directions = directions.reshape(b * n, k, 3).contiguous()
     if _needs_grad(kernel, support):
         out = _KernelResponseMax.apply(flat_directions, kernel, flat, flat_support)
@@ -191,7 +191,7 @@ def gather_max(features: Tensor, neighbors: Tensor) -> Tensor:
     n, k = neighbors.shape[1:]
     if k > 255:
         raise ValueError(f"at most 255 neighbours, got {k}")
-    flat_features, flat = features.reshape(b * m, c), _flat_rows(neighbors, m)
+    flat_features, flat = features.reshape(b * m, c), flat_rows(neighbors, m)
     if _needs_grad(features):
         out = _GatherMax.apply(flat_features, flat)
     else:
