@@ -13,11 +13,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["LABEL_KEYS", "OPTIONAL_LABEL_KEYS", "TEST_LABEL_KEYS", "TruthRow", "label_dict", "similarity_matrix"]
+__all__ = ["LABEL_KEYS", "TEST_LABEL_KEYS", "TruthRow", "label_dict", "similarity_matrix"]
 
-# Keys every label has (SPD's), the ones hspose adds when known, and the test splits' extras.
+# Keys every label has (SPD's) and the test splits' extras (hspose also adds handle_visibility and
+# depth_pixels when known).
 LABEL_KEYS = ("class_ids", "bboxes", "scales", "rotations", "translations", "instance_ids", "model_list")
-OPTIONAL_LABEL_KEYS = ("handle_visibility", "depth_pixels")
 TEST_LABEL_KEYS = ("size", "poses")
 
 

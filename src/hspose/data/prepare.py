@@ -41,17 +41,15 @@ from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_
 from hspose.data.prepare_frames import (
     FrameContext,
     PrepareConfig,
-    derive_handle_visibility,
-    frame_seed,
     process_frame,
     set_context,
 )
 from hspose.data.prepare_journal import frames_to_do, journal_path, read_journal
 from hspose.data.prepare_models import prepare_models
 from hspose.fileio import atomic_write_json, parallel_map
+from hspose.nocs_label import TEST_LABEL_KEYS
 
-__all__ = ["prepare", "prepare_models", "derive_handle_visibility", "PrepareConfig", "SPLITS", "frame_seed",
-           "validate"]
+__all__ = ["prepare", "prepare_models", "PrepareConfig", "SPLITS", "validate"]
 
 log = logging.getLogger(__name__)
 
@@ -145,7 +143,7 @@ def validate(root: Path, progress: bool = True) -> dict:
                     raise ValueError(
                         f"{prefix}{LABEL}: models not in {MODEL_PICKLES[(source, split)]}: {missing}"
                     )
-                if split in ("val", "test") and not {"poses", "size"} <= set(label):
+                if split in ("val", "test") and not set(TEST_LABEL_KEYS) <= set(label):
                     raise ValueError(f"{prefix}{LABEL}: test label lacks poses/size")
             except (ValueError, FileNotFoundError) as error:
                 problems.append({"file": str(prefix), "reason": str(error)})

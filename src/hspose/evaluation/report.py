@@ -10,7 +10,7 @@ from pathlib import Path
 
 from hspose.categories import CATEGORY_NAMES
 from hspose.evaluation.plots import plot_ap_curves
-from hspose.fileio import atomic_write_bytes
+from hspose.fileio import atomic_write_bytes, atomic_write_text
 
 __all__ = ["format_table", "write_report", "IOU_LABELS", "POSE_COLUMNS"]
 
@@ -114,7 +114,7 @@ def write_report(
     for heading, body in (extra_sections or {}).items():
         lines += [f"## {heading}", "", body.rstrip(), ""]
     report = out_dir / "report.md"
-    atomic_write_bytes(report, "\n".join(lines).encode())
+    atomic_write_text(report, "\n".join(lines))
     payload = {"title": title}
     for m in (metrics_nocs, metrics_box):
         if m is not None:
