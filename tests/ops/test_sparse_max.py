@@ -1,12 +1,26 @@
-"""Gather-max ops with a winners-only backward, against the plain autograd expressions."""
+"""Gather-max ops with a winners-only backward, against the plain autograd expressions.
+
+Every test runs twice: through the fused C kernels (``native``) and through the chunked PyTorch
+path that CUDA, bfloat16, export and compiler-less machines use (``torch``).
+"""
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from hspose.ops import native
 from hspose.ops.graph import neighbor_directions, upsample_nearest
 from hspose.ops.knn import knn_gather, knn_indices
 from hspose.ops.sparse_max import gather_max, kernel_response_max
+
+
+@pytest.fixture(autouse=True, params=["native", "torch"])
+def path(request, monkeypatch):
+    if request.param == "torch":
+        monkeypatch.setattr(native, "supports", lambda *tensors: False)
+    elif not native.available():
+        pytest.skip("no C compiler: the native kernels are not built")
+    return request.param
 
 
 def plain_response(directions, kernel, idx, support):
@@ -107,3 +121,100 @@ def test_upsample_gradient_equals_plain_indexing():
     grad = torch.randn_like(ref)
     assert torch.equal(torch.autograd.grad(ours, coarse, grad)[0], torch.autograd.grad(ref, coarse, grad)[0])
     assert torch.autograd.gradcheck(lambda c: upsample_nearest(c, nearest), (coarse,))
+
+
+def _reference_response_loops(directions, kernel, idx, support):
+    """The definition, one output element at a time: (max over j, first maximal j)."""
+    b, n, k, _ = directions.shape
+    sc = kernel.shape[1]
+    value = torch.empty(b, n, sc, dtype=directions.dtype)
+    first = torch.empty(b, n, sc, dtype=torch.long)
+    for bi in range(b):
+        for i in range(n):
+            for c in range(sc):
+                best, arg = None, None
+                for j in range(k):
+                    v = float(directions[bi, i, j] @ kernel[:, c])
+                    if support is not None:
+                        v = max(v, 0.0) * float(support[bi, idx[bi, i, j], c])
+                    if best is None or v > best:
+                        best, arg = v, j
+                value[bi, i, c] = best if support is not None else max(best, 0.0)
+                first[bi, i, c] = arg
+    return value, first
+
+
+@pytest.mark.parametrize("with_support", [True, False])
+def test_kernel_response_equals_the_loop_definition(with_support):
+    directions, kernel, idx, support = setup(b=2, n=9, k=4, sc=5, seed=4, with_support=with_support)
+    value, first = _reference_response_loops(directions, kernel.detach(), idx,
+                                             None if support is None else support.detach())
+    torch.testing.assert_close(kernel_response_max(directions, kernel, idx, support), value, rtol=0, atol=1e-15)
+    # The gradient of one output element reaches only its first maximal neighbour's support row.
+    if support is not None:
+        out = kernel_response_max(directions, kernel, idx, support)
+        (g,) = torch.autograd.grad(out[1, 3, 2], support)
+        row = idx[1, 3, first[1, 3, 2]]
+        nonzero = g.nonzero().tolist()
+        assert all(r == [1, int(row), 2] for r in nonzero)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_float32_and_float64_agree_with_the_plain_expression(dtype):
+    g = torch.Generator().manual_seed(5)
+    idx = knn_indices(torch.randn(2, 200, 3, generator=g), 10)
+    directions = neighbor_directions(torch.randn(2, 200, 3, generator=g, dtype=dtype), idx)
+    kernel = F.normalize(torch.randn(3, 300, generator=g, dtype=dtype), dim=0).requires_grad_()  # > one column block
+    support = torch.randn(2, 200, 300, generator=g, dtype=dtype).requires_grad_()
+    ours = kernel_response_max(directions, kernel, idx, support)
+    ref = plain_response(directions, kernel, idx, support)
+    eps = torch.finfo(dtype).eps
+    torch.testing.assert_close(ours, ref, rtol=4 * eps, atol=4 * eps)
+    grad = torch.randn_like(ref)
+    tol = 1e-4 if dtype == torch.float32 else 1e-10  # float32: the kernel gradient sums 4,000 products
+    ours_grad = torch.autograd.grad(ours, (kernel, support), grad)
+    for a, b in zip(ours_grad, torch.autograd.grad(ref, (kernel, support), grad)):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    g = torch.Generator().manual_seed(6)
+    idx = knn_indices(torch.randn(4, 256, 3, generator=g), 10)
+    directions = neighbor_directions(torch.randn(4, 256, 3, generator=g), idx)
+    kernel = F.normalize(torch.randn(3, 128, generator=g), dim=0).requires_grad_()
+    support = torch.randn(4, 256, 128, generator=g).requires_grad_()
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            out = kernel_response_max(directions, kernel, idx, support)
+            pooled = gather_max(support, idx)
+            grads = torch.autograd.grad(out.square().sum() + pooled.square().sum(), (kernel, support))
+            results.append((out, pooled, *grads))
+    finally:
+        torch.set_num_threads(before)
+    for other in results[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(results[0], other))
+
+
+def test_nan_propagates_like_amax():
+    directions, kernel, idx, support = setup(with_support=True)
+    support = support.detach().clone()
+    support[0, idx[0, 3, 1]] = float("nan")
+    out = kernel_response_max(directions, kernel.detach(), idx, support)
+    ref = plain_response(directions, kernel.detach(), idx, support)
+    assert torch.equal(out.isnan(), ref.isnan()) and out[0, 3].isnan().any()
+    features = torch.randn(2, 23, 4, dtype=torch.float64)
+    features[1, idx[1, 5, 2], 1] = float("nan")
+    assert gather_max(features, idx)[1, 5, 1].isnan()
+
+
+def test_out_of_range_neighbours_are_an_index_error():
+    directions, kernel, idx, support = setup()
+    bad = idx.clone()
+    bad[0, 0, 0] = 23
+    with pytest.raises(IndexError, match=r"\[0, 23\)"):
+        kernel_response_max(directions, kernel, bad, support)
+    with pytest.raises(IndexError, match=r"\[0, 23\)"):
+        gather_max(support.detach(), bad)

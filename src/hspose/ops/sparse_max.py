@@ -13,13 +13,21 @@ whose backward routes to the returned index), where ``amax`` would split it even
 a non-zero value need two neighbours with bit-identical products (duplicated points of tiled
 clouds); zero-valued ties receive no gradient in either convention.
 
-Deterministic: ``scatter_add_`` on CPU reduces each output column in one thread in index order.
+On CPU (float32, float64) the fused C kernels of :mod:`hspose.ops.native` do both passes: each
+output is a running max in registers, so the product never reaches memory (about 10x fewer bytes
+moved than the chunked PyTorch path, which remains for CUDA, bfloat16, export and machines without
+a C compiler; the two agree to the last bit of the products' rounding).
+
+Deterministic: ``scatter_add_`` on CPU reduces each output column in one thread in index order, and
+the native backward splits columns between threads, each accumulating its columns in row order.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
+
+from hspose.ops import native
 
 __all__ = ["kernel_response_max", "gather_max", "flat_rows"]
 
@@ -37,6 +45,13 @@ def flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
     b, n, k = neighbors.shape
     offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * num_source
     return (neighbors + offsets).reshape(b * n, k)
+
+
+def _check_range(neighbors: Tensor, num_source: int) -> None:
+    """Out-of-range indices are an IndexError here, before any kernel (the native ones read unchecked)."""
+    if neighbors.numel() and (int(neighbors.min()) < 0 or int(neighbors.max()) >= num_source):
+        raise IndexError(f"neighbour indices must lie in [0, {num_source}), got "
+                         f"[{int(neighbors.min())}, {int(neighbors.max())}]")
 
 
 def _max_and_winner(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -61,6 +76,8 @@ def _needs_grad(*tensors: Tensor | None) -> bool:
 def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None,
                      keep_winner: bool) -> tuple[Tensor, Tensor | None]:
     """The forward, chunk by chunk: max over k of relu(d·kernel)[·support] and (optionally) the winner."""
+    if native.supports(directions, kernel, support):
+        return native.response_forward(directions, kernel.contiguous(), flat_neighbors, support, keep_winner)
     rows, k, _ = directions.shape
     sc = kernel.shape[1]
     step = _rows_per_chunk(k, sc)
@@ -94,12 +111,17 @@ class _KernelResponseMax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         directions, kernel, flat_neighbors, winner, support = ctx.saved_tensors
+        want_support = ctx.has_support and ctx.needs_input_grad[3]
+        if native.supports(directions, kernel, support, grad_out):
+            grad_kernel, grad_support = native.response_backward(
+                directions, kernel.contiguous(), flat_neighbors, winner, support, grad_out.contiguous(),
+                ctx.needs_input_grad[1], want_support)
+            return None, grad_kernel, None, grad_support
         rows, k, _ = directions.shape
         sc = kernel.shape[1]
         # The backward's temporaries are (rows, S·C), k times smaller than the forward's product.
         step = _rows_per_chunk(1, 2 * sc)
         grad_kernel = torch.zeros_like(kernel) if ctx.needs_input_grad[1] else None
-        want_support = ctx.has_support and ctx.needs_input_grad[3]
         grad_support = torch.zeros_like(support) if want_support else None
         grad_out = grad_out.contiguous()
         for start in range(0, rows, step):
@@ -140,8 +162,9 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
         raise ValueError(f"at most 255 neighbours, got {k}")
     if directions.requires_grad:
         raise ValueError("kernel_response_max does not differentiate the neighbour directions")
-    flat_support = None if support is None else support.reshape(-1, support.shape[-1])
+    flat_support = None if support is None else support.reshape(-1, support.shape[-1]).contiguous()
     flat = flat_rows(neighbors, n)
+    _check_range(neighbors, n)
     flat_directions = directions.reshape(b * n, k, 3).contiguous()
     if _needs_grad(kernel, support):
         out = _KernelResponseMax.apply(flat_directions, kernel, flat, flat_support)
@@ -151,6 +174,8 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
 
 
 def _gather_max_chunks(features: Tensor, flat_neighbors: Tensor, keep_winner: bool) -> tuple[Tensor, Tensor | None]:
+    if native.supports(features):
+        return native.gather_max_forward(features, flat_neighbors, keep_winner)
     rows, k = flat_neighbors.shape
     c = features.shape[1]
     step = _rows_per_chunk(k, c)
@@ -179,6 +204,8 @@ class _GatherMax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         flat_neighbors, winner = ctx.saved_tensors
+        if native.supports(grad_out) and grad_out.dtype == ctx.dtype:
+            return native.gather_max_backward(flat_neighbors, winner, grad_out.contiguous(), ctx.num_source), None
         source = flat_neighbors.gather(1, winner.long())  # (rows, C) winning source row
         grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1], dtype=ctx.dtype)
         grad.scatter_add_(0, source, grad_out.contiguous().to(grad.dtype))
@@ -191,7 +218,8 @@ def gather_max(features: Tensor, neighbors: Tensor) -> Tensor:
     n, k = neighbors.shape[1:]
     if k > 255:
         raise ValueError(f"at most 255 neighbours, got {k}")
-    flat_features, flat = features.reshape(b * m, c), flat_rows(neighbors, m)
+    flat_features, flat = features.reshape(b * m, c).contiguous(), flat_rows(neighbors, m)
+    _check_range(neighbors, m)
     if _needs_grad(features):
         out = _GatherMax.apply(flat_features, flat)
     else:

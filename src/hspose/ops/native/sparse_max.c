@@ -1,0 +1,168 @@
+/* Fused CPU kernels behind hspose.ops.sparse_max: the graph-conv kernel response max and the
+ * neighbourhood max, forward (value and winning neighbour) and winners-only backward.
+ *
+ * The PyTorch expression materialises a (rows, k, S*C) product and passes over it six times
+ * (product, relu, gather, multiply, max, winner). Here each output element is one register-resident
+ * running max over its k neighbours, so the product never reaches memory.
+ *
+ * Conventions shared with the PyTorch path (hspose/ops/sparse_max.py):
+ *   - the winner is the first maximal neighbour (strictly greater replaces), as max(dim)[0];
+ *   - a NaN wins and stays, so NaN propagates like amax;
+ *   - pre = d0*k0 + d1*k1 + d2*k2 is one fixed sequence of two fused multiply-adds, written out
+ *     with fma() and built with -ffp-contract=off, so the backward recomputes exactly the forward's
+ *     value (its sign decides the relu gradient);
+ *   - forwards split rows across threads, backwards split columns: every output and every gradient
+ *     element is accumulated by one thread in row order, so results do not depend on the thread
+ *     count.
+ * Indices are int64 rows of the flattened (B*M, C) source; the caller checks their range.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define BLOCK 256 /* output columns per pass: the running max, winners and kernel slice stay in L1 */
+
+#define DEFINE_KERNELS(T, S, FMA)                                                                   \
+static inline T pre_##S(const T *d, const T *kernel, int64_t sc, int64_t c) {                      \
+    return FMA(d[0], kernel[c], FMA(d[1], kernel[sc + c], d[2] * kernel[2 * sc + c]));              \
+}                                                                                                   \
+                                                                                                    \
+int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T *dirs,              \
+                         const T *kernel, const int64_t *idx, const T *support, T *out,             \
+                         uint8_t *winner) {                                                         \
+    int32_t win[BLOCK];                                                                             \
+    for (int64_t r = r0; r < r1; ++r) {                                                             \
+        const T *d = dirs + r * k * 3;                                                              \
+        const int64_t *nb = idx + r * k;                                                            \
+        T *o = out + r * sc;                                                                        \
+        for (int64_t c0 = 0; c0 < sc; c0 += BLOCK) {                                                \
+            const int64_t n = sc - c0 < BLOCK ? sc - c0 : BLOCK;                                    \
+            T *oc = o + c0;                                                                         \
+            const T *kc = kernel + c0;                                                              \
+            for (int64_t j = 0; j < k; ++j) {                                                       \
+                const T *dj = d + 3 * j;                                                            \
+                const T *s = support ? support + nb[j] * sc + c0 : NULL;                            \
+                /* j = 0 initialises; the branches are loop-invariant, the inner loops branch-free */ \
+                if (s && j == 0)                                                                    \
+                    for (int64_t c = 0; c < n; ++c) {                                               \
+                        const T v = pre_##S(dj, kc, sc, c);                                         \
+                        oc[c] = (v < 0 ? (T)0 : v) * s[c];                                          \
+                        win[c] = 0;                                                                 \
+                    }                                                                               \
+                else if (s)                                                                         \
+                    for (int64_t c = 0; c < n; ++c) {                                               \
+                        const T p = pre_##S(dj, kc, sc, c);                                         \
+                        const T v = (p < 0 ? (T)0 : p) * s[c];                                      \
+                        const int better = v > oc[c] || v != v;                                     \
+                        oc[c] = better ? v : oc[c];                                                 \
+                        win[c] = better ? (int32_t)j : win[c];                                      \
+                    }                                                                               \
+                else if (j == 0)                                                                    \
+                    for (int64_t c = 0; c < n; ++c) {                                               \
+                        oc[c] = pre_##S(dj, kc, sc, c);                                             \
+                        win[c] = 0;                                                                 \
+                    }                                                                               \
+                else                                                                                \
+                    for (int64_t c = 0; c < n; ++c) {                                               \
+                        const T v = pre_##S(dj, kc, sc, c);                                         \
+                        const int better = v > oc[c] || v != v;                                     \
+                        oc[c] = better ? v : oc[c];                                                 \
+                        win[c] = better ? (int32_t)j : win[c];                                      \
+                    }                                                                               \
+            }                                                                                       \
+            if (winner)                                                                             \
+                for (int64_t c = 0; c < n; ++c) winner[r * sc + c0 + c] = (uint8_t)win[c];         \
+        }                                                                                           \
+        /* surface layer: relu is monotone, so the max of relu is relu of the max */                \
+        if (!support)                                                                               \
+            for (int64_t c = 0; c < sc; ++c) o[c] = o[c] < 0 ? (T)0 : o[c];                         \
+    }                                                                                               \
+    return 0;                                                                                       \
+}                                                                                                   \
+                                                                                                    \
+int response_backward_##S(int64_t c0, int64_t c1, int64_t rows, int64_t k, int64_t sc,             \
+                          const T *dirs, const T *kernel, const int64_t *idx, const uint8_t *winner,\
+                          const T *support, const T *grad_out, T *grad_kernel, T *grad_support) {   \
+    double *acc = NULL;                                                                             \
+    const int64_t n = c1 - c0;                                                                      \
+    if (grad_kernel) {                                                                              \
+        acc = (double *)calloc((size_t)(3 * n), sizeof(double));                                    \
+        if (!acc) return 1;                                                                         \
+    }                                                                                               \
+    for (int64_t r = 0; r < rows; ++r) {                                                            \
+        const T *d = dirs + r * k * 3;                                                              \
+        const int64_t *nb = idx + r * k;                                                            \
+        for (int64_t c = c0; c < c1; ++c) {                                                         \
+            const int64_t j = winner[r * sc + c];                                                   \
+            const T *dj = d + 3 * j;                                                                \
+            const T pre = pre_##S(dj, kernel, sc, c);                                               \
+            T g = grad_out[r * sc + c];                                                             \
+            if (support) {                                                                          \
+                const int64_t src = nb[j] * sc + c;                                                 \
+                if (grad_support) grad_support[src] += g * (pre < 0 ? (T)0 : pre);                  \
+                g *= support[src];                                                                  \
+            }                                                                                       \
+            if (acc && pre > 0) {                                                                   \
+                acc[c - c0] += (double)(g * dj[0]);                                                 \
+                acc[n + c - c0] += (double)(g * dj[1]);                                             \
+                acc[2 * n + c - c0] += (double)(g * dj[2]);                                         \
+            }                                                                                       \
+        }                                                                                           \
+    }                                                                                               \
+    if (acc) {                                                                                      \
+        for (int64_t c = c0; c < c1; ++c) {                                                         \
+            grad_kernel[c] = (T)acc[c - c0];                                                        \
+            grad_kernel[sc + c] = (T)acc[n + c - c0];                                               \
+            grad_kernel[2 * sc + c] = (T)acc[2 * n + c - c0];                                       \
+        }                                                                                           \
+        free(acc);                                                                                  \
+    }                                                                                               \
+    return 0;                                                                                       \
+}                                                                                                   \
+                                                                                                    \
+int gather_max_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t ch, const T *features,        \
+                           const int64_t *idx, T *out, uint8_t *winner) {                           \
+    int32_t win[BLOCK];                                                                             \
+    for (int64_t r = r0; r < r1; ++r) {                                                             \
+        const int64_t *nb = idx + r * k;                                                            \
+        T *o = out + r * ch;                                                                        \
+        for (int64_t c0 = 0; c0 < ch; c0 += BLOCK) {                                                \
+            const int64_t n = ch - c0 < BLOCK ? ch - c0 : BLOCK;                                    \
+            T *oc = o + c0;                                                                         \
+            const T *f0 = features + nb[0] * ch + c0;                                               \
+            for (int64_t c = 0; c < n; ++c) {                                                       \
+                oc[c] = f0[c];                                                                      \
+                win[c] = 0;                                                                         \
+            }                                                                                       \
+            for (int64_t j = 1; j < k; ++j) {                                                       \
+                const T *f = features + nb[j] * ch + c0;                                            \
+                for (int64_t c = 0; c < n; ++c) {                                                   \
+                    const T v = f[c];                                                               \
+                    const int better = v > oc[c] || v != v;                                         \
+                    oc[c] = better ? v : oc[c];                                                     \
+                    win[c] = better ? (int32_t)j : win[c];                                          \
+                }                                                                                   \
+            }                                                                                       \
+            if (winner)                                                                             \
+                for (int64_t c = 0; c < n; ++c) winner[r * ch + c0 + c] = (uint8_t)win[c];         \
+        }                                                                                           \
+    }                                                                                               \
+    return 0;                                                                                       \
+}                                                                                                   \
+                                                                                                    \
+int gather_max_backward_##S(int64_t c0, int64_t c1, int64_t rows, int64_t k, int64_t ch,           \
+                            const int64_t *idx, const uint8_t *winner, const T *grad_out,           \
+                            T *grad_features) {                                                     \
+    for (int64_t r = 0; r < rows; ++r) {                                                            \
+        const int64_t *nb = idx + r * k;                                                            \
+        for (int64_t c = c0; c < c1; ++c)                                                           \
+            grad_features[nb[winner[r * ch + c]] * ch + c] += grad_out[r * ch + c];                 \
+    }                                                                                               \
+    return 0;                                                                                       \
+}
+
+DEFINE_KERNELS(float, f32, fmaf)
+DEFINE_KERNELS(double, f64, fma)
+
+/* The source version the loader checks, so a stale cached build is never used. */
+int hspose_native_abi(void) { return 1; }
