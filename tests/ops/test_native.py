@@ -42,7 +42,7 @@ def test_build_is_cached_and_reused(fresh):
     if native._compiler() is None:
         pytest.skip("no C compiler")
     assert native.available()
-    (built,) = (fresh / "native").glob("sparse_max-*.so")
+    (built,) = (fresh / "native").glob("kernels-*.so")
     stamp = built.stat().st_mtime_ns
     native._tried = False
     native._library = None

@@ -165,15 +165,16 @@ def test_float32_and_float64_agree_with_the_plain_expression(dtype):
     idx = knn_indices(torch.randn(2, 200, 3, generator=g), 10)
     directions = neighbor_directions(torch.randn(2, 200, 3, generator=g, dtype=dtype), idx)
     kernel = F.normalize(torch.randn(3, 300, generator=g, dtype=dtype), dim=0).requires_grad_()  # > one column block
-    support = torch.randn(2, 200, 300, generator=g, dtype=dtype).requires_grad_()
+    wide = torch.randn(2, 200, 340, generator=g, dtype=dtype).requires_grad_()
+    support = wide[..., 40:]  # a column slice, as the layer's support block of its product
     ours = kernel_response_max(directions, kernel, idx, support)
     ref = plain_response(directions, kernel, idx, support)
     eps = torch.finfo(dtype).eps
     torch.testing.assert_close(ours, ref, rtol=4 * eps, atol=4 * eps)
     grad = torch.randn_like(ref)
     tol = 1e-4 if dtype == torch.float32 else 1e-10  # float32: the kernel gradient sums 4,000 products
-    ours_grad = torch.autograd.grad(ours, (kernel, support), grad)
-    for a, b in zip(ours_grad, torch.autograd.grad(ref, (kernel, support), grad)):
+    ours_grad = torch.autograd.grad(ours, (kernel, wide), grad)
+    for a, b in zip(ours_grad, torch.autograd.grad(ref, (kernel, wide), grad)):
         torch.testing.assert_close(a, b, rtol=tol, atol=tol)
 
 
@@ -218,3 +219,21 @@ def test_out_of_range_neighbours_are_an_index_error():
         kernel_response_max(directions, kernel, bad, support)
     with pytest.raises(IndexError, match=r"\[0, 23\)"):
         gather_max(support.detach(), bad)
+
+
+def test_add_upsampled_equals_the_indexed_sum_in_value_and_gradient():
+    from hspose.ops.graph import add_upsampled_
+
+    g = torch.Generator().manual_seed(7)
+    coarse = torch.randn(3, 6, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    fine = torch.randn(3, 20, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    nearest = torch.randint(0, 6, (3, 20), generator=g)
+    ref = fine * 2 + coarse[torch.arange(3).unsqueeze(1), nearest]
+    ours = add_upsampled_(fine * 2, coarse, nearest)  # fine * 2: a fresh tensor, as SplitLinear's product
+    assert torch.equal(ours, ref)
+    grad = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad(ours, (coarse, fine), grad), torch.autograd.grad(ref, (coarse, fine), grad)):
+        assert torch.equal(a, b)
+    assert torch.autograd.gradcheck(lambda c, f: add_upsampled_(f * 1.0, c, nearest), (coarse, fine))
+    with pytest.raises(IndexError, match=r"upsampling indices must lie in \[0, 6\)"):
+        add_upsampled_(fine.detach().clone(), coarse.detach(), nearest + 1)

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hspose.ops.graph import upsample_nearest
+from hspose.ops.graph import add_upsampled_, upsample_nearest
 
 __all__ = ["SplitLinear", "Upsampled", "Part"]
 
@@ -93,11 +93,11 @@ class SplitLinear(nn.Module):
             elif key == "point":
                 out = x @ w.T
             else:
-                coarse.append(upsample_nearest(x @ w.T, index))
+                coarse.append((x @ w.T, index))
         # In-place sums: ``out`` is always a fresh product or gather, which no backward reads, so
         # the (B, N, out) result is written once per term instead of once per intermediate.
-        for term in coarse:
-            out = term if out is None else out.add_(term)
+        for product, index in coarse:
+            out = upsample_nearest(product, index) if out is None else add_upsampled_(out, product, index)
         if out is None:
             raise ValueError("SplitLinear needs at least one per-point or upsampled part")
         if per_object is not None:

@@ -6,11 +6,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from hspose.ops import native
 from hspose.ops.knn import knn_gather
 from hspose.ops.sparse_max import gather_max
 
 __all__ = ["cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool",
-           "upsample_nearest"]
+           "upsample_nearest", "add_upsampled_"]
 
 
 def cloud_centroid(points: Tensor) -> Tensor:
@@ -95,3 +96,44 @@ def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
     else:
         out = rows.index_select(0, flat)  # several times faster than advanced indexing on CPU
     return out.view(b, nearest.shape[1], c)
+
+
+class _AddUpsampled(torch.autograd.Function):
+    """out += source[index] in place over flat rows (native: one pass); the backward passes the
+    gradient through to ``out`` and sums rows back into ``source`` with one ``index_add_``."""
+
+    @staticmethod
+    def forward(ctx, out: Tensor, source: Tensor, index: Tensor):
+        ctx.mark_dirty(out)
+        ctx.save_for_backward(index)
+        ctx.num_rows = source.shape[0]
+        native.gather_add_(out, source, index)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (index,) = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_source = grad.new_zeros(ctx.num_rows, grad.shape[1]).index_add_(0, index, grad)
+        return grad, grad_source, None
+
+
+def add_upsampled_(out: Tensor, features: Tensor, nearest: Tensor) -> Tensor:
+    """``out += upsample_nearest(features, nearest)`` in place: (B, N, C), (B, M, C), (B, N) → out.
+
+    On CPU the gather and the sum are one pass (no (B, N, C) copy is written and read back).
+    ``out`` must be a fresh result that no backward reads (a product, not a saved activation).
+    """
+    b, m, c = features.shape
+    n = nearest.shape[1]
+    if out.shape != (b, n, c):
+        raise ValueError(f"out has shape {tuple(out.shape)}, expected {(b, n, c)}")
+    if torch.compiler.is_exporting():  # no data-dependent checks in a traced graph
+        return out.add_(upsample_nearest(features, nearest))
+    native.check_index(nearest, m, "upsampling indices")
+    if not (out.is_contiguous() and native.supports(out, features)):
+        return out.add_(upsample_nearest(features, nearest))
+    flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
+    rows = features.reshape(b * m, c).contiguous()
+    _AddUpsampled.apply(out.view(b * n, c), rows, flat)
+    return out

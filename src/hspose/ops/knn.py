@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from hspose.ops import native
+
 __all__ = ["squared_distances", "knn_indices", "knn_gather", "nearest_index"]
 
 
@@ -18,6 +20,21 @@ def squared_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
     return inner + (x * x).sum(-1, keepdim=True) + (y * y).sum(-1).unsqueeze(1)
 
 
+def _ranking_terms(x: Tensor, y: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(x, y) in float64, |x_i|² and the column terms |y_j|² + j·step of :func:`_ranking_distances`."""
+    x = x.double()
+    y = x if y is None else y.double()
+    xx, yy = (x * x).sum(-1), (y * y).sum(-1)
+    # The expansion's rounding error scales with the squared norms, not with the distance: the
+    # tie-break step is 1e-13 of the largest squared norm, far above that error (~1e-15 of it)
+    # and far below any gap between float32 inputs that are not tied.
+    step = (xx.amax(-1) + yy.amax(-1)) * 1e-13 + 1e-300
+    # Candidate j's tie-break is folded into its |y_j|²: exact ties keep their order, as the steps
+    # are far above the rounding of every later addition.
+    column = yy + torch.arange(y.shape[1], dtype=y.dtype, device=y.device) * step.unsqueeze(-1)
+    return x, y, xx, column
+
+
 def _ranking_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
     """Squared distances for ranking neighbours: float64, exact ties broken by candidate index.
 
@@ -27,24 +44,30 @@ def _ranking_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
     exact ties — duplicated points of tiled clouds, bit-identical pooled features — go to the lower
     index in every runtime instead of to whatever each top-k happens to do.
     """
-    x = x.double()
-    y = x if y is None else y.double()
-    xx, yy = (x * x).sum(-1), (y * y).sum(-1)
-    # The expansion's rounding error scales with the squared norms, not with the distance: the
-    # tie-break step is 1e-13 of the largest squared norm, far above that error (~1e-15 of it)
-    # and far below any gap between float32 inputs that are not tied.
-    step = (xx.amax(-1) + yy.amax(-1)) * 1e-13 + 1e-300
-    # Candidate j's tie-break is folded into its |y_j|² before the sum, and the product is
-    # accumulated onto the sum in one baddbmm: one pass over the (N, M) matrix instead of four.
-    # Exact ties keep their order: the steps are far above the rounding of every later addition.
-    column = yy + torch.arange(y.shape[1], dtype=y.dtype, device=y.device) * step.unsqueeze(-1)
+    x, y, xx, column = _ranking_terms(x, y)
+    # The product accumulated onto the sum in one baddbmm: one pass over the (N, M) matrix, not four.
     return torch.baddbmm(xx.unsqueeze(-1) + column.unsqueeze(1), x, y.transpose(1, 2), alpha=-2.0)
+
+
+# Up to this many coordinates the native selection forms the inner products itself: a GEMM with so
+# short a reduction only writes the (N, M) matrix that the selection then reads back.
+POINT_DIMENSIONS = 8
+
+
+def _native_select(x: Tensor, y: Tensor | None, k: int) -> Tensor:
+    """The same ranking on CPU through hspose.ops.native: one float64 GEMM, then a fused selection
+    that forms each distance as it compares it (no (N, M) matrix written, masked or sorted)."""
+    exclude_self = y is None  # a search of a set against itself never returns the point itself
+    x, y, xx, column = _ranking_terms(x, y)
+    if x.shape[-1] <= POINT_DIMENSIONS:
+        return native.knn_select_points(x, y.transpose(1, 2), xx, column, k, exclude_self)
+    return native.knn_select(torch.bmm(x, y.transpose(1, 2)), xx, column, k, exclude_self)
 
 
 def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
     """Indices of the k nearest neighbours of each point, the point itself excluded.
 
-    Self is excluded by index (the diagonal is set to +inf), not by dropping rank 0 as the
+    Self is excluded by index (never a candidate), not by dropping rank 0 as the
     official code does. The two agree unless points coincide: with exact duplicates (tiled
     clouds, or bit-identical pooled features) a duplicate of point i is at distance 0 and is
     returned as one of its neighbours, while i itself never is.
@@ -66,8 +89,12 @@ def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
         # A Python loop over batch chunks would fix the batch size of an exported graph.
         distance = _ranking_distances(points).masked_fill(eye, float("inf"))
         return distance.topk(k, dim=-1, largest=False, sorted=True).indices
+    use_native = native.supports(points) and k <= 256
     out = []
     for start in range(0, points.shape[0], chunk_size):
+        if use_native:
+            out.append(_native_select(points[start:start + chunk_size], None, k))
+            continue
         distance = _ranking_distances(points[start:start + chunk_size])
         distance.masked_fill_(eye, float("inf"))
         out.append(distance.topk(k, dim=-1, largest=False, sorted=True).indices)
@@ -82,4 +109,6 @@ def knn_gather(features: Tensor, idx: Tensor) -> Tensor:
 
 def nearest_index(target: Tensor, source: Tensor) -> Tensor:
     """For each target point the index of its nearest source point: (B, N1, 3), (B, N2, 3) → (B, N1)."""
+    if native.supports(target, source):
+        return _native_select(target, source, 1).squeeze(-1)
     return _ranking_distances(target, source).argmin(dim=-1)

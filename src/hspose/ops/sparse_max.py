@@ -47,13 +47,6 @@ def flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
     return (neighbors + offsets).reshape(b * n, k)
 
 
-def _check_range(neighbors: Tensor, num_source: int) -> None:
-    """Out-of-range indices are an IndexError here, before any kernel (the native ones read unchecked)."""
-    if neighbors.numel() and (int(neighbors.min()) < 0 or int(neighbors.max()) >= num_source):
-        raise IndexError(f"neighbour indices must lie in [0, {num_source}), got "
-                         f"[{int(neighbors.min())}, {int(neighbors.max())}]")
-
-
 def _max_and_winner(x: Tensor) -> tuple[Tensor, Tensor]:
     """(r, k, C) → max over k (r, C) and the first maximal k (r, C) uint8.
 
@@ -162,9 +155,10 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
         raise ValueError(f"at most 255 neighbours, got {k}")
     if directions.requires_grad:
         raise ValueError("kernel_response_max does not differentiate the neighbour directions")
-    flat_support = None if support is None else support.reshape(-1, support.shape[-1]).contiguous()
+    # A column slice of the layer's product (rows strided): the native kernels read it in place.
+    flat_support = None if support is None else support.reshape(-1, support.shape[-1])
     flat = flat_rows(neighbors, n)
-    _check_range(neighbors, n)
+    native.check_index(neighbors, n)
     flat_directions = directions.reshape(b * n, k, 3).contiguous()
     if _needs_grad(kernel, support):
         out = _KernelResponseMax.apply(flat_directions, kernel, flat, flat_support)
@@ -219,7 +213,7 @@ def gather_max(features: Tensor, neighbors: Tensor) -> Tensor:
     if k > 255:
         raise ValueError(f"at most 255 neighbours, got {k}")
     flat_features, flat = features.reshape(b * m, c).contiguous(), flat_rows(neighbors, m)
-    _check_range(neighbors, m)
+    native.check_index(neighbors, m)
     if _needs_grad(features):
         out = _GatherMax.apply(flat_features, flat)
     else:

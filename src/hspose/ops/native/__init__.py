@@ -1,6 +1,7 @@
-"""Fused CPU kernels for the gather-max ops, compiled on first use with the system C compiler.
+"""Fused CPU kernels, compiled on first use with the system C compiler: the gather-max ops
+(``sparse_max.c``) and the neighbour selection (``knn.c``).
 
-The kernels (``sparse_max.c``) are plain C with no PyTorch headers, so a build takes about a
+The kernels are plain C with no PyTorch headers, so a build takes about a
 second; the shared library is cached per source, compiler and CPU under
 ``$HSPOSE_CACHE_DIR`` (default ``$XDG_CACHE_HOME/hspose`` or ``~/.cache/hspose``) and loaded with
 ctypes. ctypes releases the GIL during a call, so a pool of Python threads runs disjoint row (or
@@ -29,9 +30,9 @@ import torch
 from torch import Tensor
 
 __all__ = ["available", "supports", "response_forward", "response_backward", "gather_max_forward",
-           "gather_max_backward", "cache_dir"]
+           "gather_max_backward", "gather_add_", "knn_select", "check_index", "knn_select_points", "cache_dir"]
 
-SOURCE = Path(__file__).with_name("sparse_max.c")
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("sparse_max.c", "knn.c"))
 ABI = 1  # hspose_native_abi() of the current source
 FLAGS = ["-O3", "-ffp-contract=off", "-fPIC", "-shared", "-std=c11"]
 # Work items below this many multiply-adds run on the calling thread: a pool hand-off costs ~50 µs.
@@ -45,11 +46,14 @@ _pool_size = 0
 
 _i64, _ptr = ctypes.c_int64, ctypes.c_void_p
 _SIGNATURES = {
-    "response_forward": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr],
-    "response_backward": [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr],
+    "response_forward": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _i64, _ptr, _ptr],
+    "response_backward": [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr, _i64, _ptr, _ptr, _ptr],
     "gather_max_forward": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
     "gather_max_backward": [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
+    "gather_add": [_i64, _i64, _i64, _ptr, _ptr, _ptr],
 }
+_SINGLE = {"knn_select_f64": [_i64, _i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
+           "knn_select_points_f64": [_i64] * 7 + [_ptr] * 5}
 _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 
 
@@ -83,7 +87,7 @@ def _build(compiler: str, target: Path) -> None:
         errors = ""
         # -march=native vectorises for this CPU; a compiler that refuses it still gets a portable build.
         for extra in (["-march=native"], []):
-            run = subprocess.run([compiler, *FLAGS, *extra, "-o", tmp, str(SOURCE), "-lm"],
+            run = subprocess.run([compiler, *FLAGS, *extra, "-o", tmp, *map(str, SOURCES), "-lm"],
                                  capture_output=True, text=True)
             if run.returncode == 0:
                 os.replace(tmp, target)
@@ -102,9 +106,9 @@ def _load() -> ctypes.CDLL | None:
     if compiler is None:
         return None
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True).stdout
-    key = hashlib.blake2b("\0".join([SOURCE.read_text(), compiler, version, " ".join(FLAGS),
+    key = hashlib.blake2b("\0".join([*(source.read_text() for source in SOURCES), compiler, version, " ".join(FLAGS),
                                      _cpu_signature()]).encode(), digest_size=10).hexdigest()
-    target = cache_dir() / f"sparse_max-{key}.so"
+    target = cache_dir() / f"kernels-{key}.so"
     if not target.exists():
         _build(compiler, target)
     library = ctypes.CDLL(str(target))
@@ -114,6 +118,8 @@ def _load() -> ctypes.CDLL | None:
         for suffix in _SUFFIX.values():
             function = getattr(library, f"{name}_{suffix}")
             function.argtypes, function.restype = argtypes, ctypes.c_int
+    for name, argtypes in _SINGLE.items():
+        getattr(library, name).argtypes, getattr(library, name).restype = argtypes, ctypes.c_int
     return library
 
 
@@ -150,8 +156,7 @@ def _parallel(function, total: int, work: int, *args) -> None:
     global _pool, _pool_size
     threads = max(1, min(torch.get_num_threads(), total))
     if threads == 1 or work < PARALLEL_MIN_WORK:
-        if function(0, total, *args) != 0:
-            raise MemoryError("native kernel: out of memory")
+        _check(function(0, total, *args))
         return
     with _lock:
         if _pool is None or _pool_size < threads:
@@ -160,12 +165,39 @@ def _parallel(function, total: int, work: int, *args) -> None:
         pool = _pool
     bounds = [total * i // threads for i in range(threads + 1)]
     futures = [pool.submit(function, bounds[i], bounds[i + 1], *args) for i in range(threads)]
-    if any(f.result() != 0 for f in futures):
+    for future in futures:
+        _check(future.result())
+
+
+def _check(code: int) -> None:
+    if code == 1:
         raise MemoryError("native kernel: out of memory")
+    if code != 0:
+        raise ValueError(f"native kernel refused its arguments (code {code})")
+
+
+def check_index(index: Tensor, bound: int, what: str = "neighbour indices") -> None:
+    """Out-of-range indices are an IndexError before any kernel runs (the kernels read unchecked)."""
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= bound):
+        raise IndexError(f"{what} must lie in [0, {bound}), got [{int(index.min())}, {int(index.max())}]")
 
 
 def _p(t: Tensor | None) -> int | None:
-    return None if t is None else t.data_ptr()
+    """The address of a contiguous tensor that the caller keeps alive for the call."""
+    if t is None:
+        return None
+    if not t.is_contiguous():
+        raise ValueError("native kernels take contiguous tensors")
+    return t.data_ptr()
+
+
+def _rows(t: Tensor | None) -> tuple[int | None, int]:
+    """(address, row stride) of a matrix whose rows are contiguous (a column slice is fine)."""
+    if t is None:
+        return None, 0
+    if t.dim() != 2 or (t.stride(1) != 1 and t.shape[1] > 1):
+        raise ValueError("native kernels take matrices with contiguous rows")
+    return t.data_ptr(), t.stride(0)
 
 
 def _fn(name: str, dtype: torch.dtype):
@@ -174,13 +206,14 @@ def _fn(name: str, dtype: torch.dtype):
 
 def response_forward(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None,
                      keep_winner: bool) -> tuple[Tensor, Tensor | None]:
-    """Contiguous (rows, k, 3), (3, S·C), (rows, k) int64, (M, S·C) or None → (rows, S·C), winners."""
+    """Contiguous (rows, k, 3), (3, S·C), (rows, k) int64, (M, S·C) with contiguous rows or None →
+    (rows, S·C), winners."""
     rows, k, _ = directions.shape
     sc = kernel.shape[1]
     out = directions.new_empty(rows, sc)
     winner = torch.empty(rows, sc, dtype=torch.uint8) if keep_winner else None
     _parallel(_fn("response_forward", directions.dtype), rows, rows * k * sc, k, sc, _p(directions),
-              _p(kernel), _p(flat_neighbors), _p(support), _p(out), _p(winner))
+              _p(kernel), _p(flat_neighbors), *_rows(support), _p(out), _p(winner))
     return out, winner
 
 
@@ -190,9 +223,9 @@ def response_backward(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor
     rows, k, _ = directions.shape
     sc = kernel.shape[1]
     grad_kernel = torch.empty_like(kernel) if want_kernel else None
-    grad_support = torch.zeros_like(support) if want_support else None
+    grad_support = support.new_zeros(support.shape) if want_support else None  # contiguous
     _parallel(_fn("response_backward", directions.dtype), sc, rows * sc, rows, k, sc, _p(directions),
-              _p(kernel), _p(flat_neighbors), _p(winner), _p(support), _p(grad_out), _p(grad_kernel),
+              _p(kernel), _p(flat_neighbors), _p(winner), *_rows(support), _p(grad_out), _p(grad_kernel),
               _p(grad_support))
     return grad_kernel, grad_support
 
@@ -215,3 +248,34 @@ def gather_max_backward(flat_neighbors: Tensor, winner: Tensor, grad_out: Tensor
     _parallel(_fn("gather_max_backward", grad_out.dtype), c, rows * c, rows, k, c, _p(flat_neighbors),
               _p(winner), _p(grad_out), _p(grad))
     return grad
+
+
+def gather_add_(out: Tensor, source: Tensor, index: Tensor) -> Tensor:
+    """out (R, C) += source[index] (index (R,) int64 into the rows of source (M, C)), in place."""
+    rows, c = out.shape
+    _parallel(_fn("gather_add", out.dtype), rows, rows * c, c, _p(out), _p(source), _p(index))
+    return out
+
+
+def knn_select(gram: Tensor, row_norm: Tensor, col_term: Tensor, k: int, exclude_self: bool) -> Tensor:
+    """Float64 (C, N, M) inner products, (C, N) row norms, (C, M) column terms → (C, N, k) indices
+    of the k smallest fma(-2, G, |x|² + c), ascending (see knn.c)."""
+    clouds, n, m = gram.shape
+    gram, row_norm, col_term = gram.contiguous(), row_norm.contiguous(), col_term.contiguous()
+    out = torch.empty(clouds, n, k, dtype=torch.long)
+    _parallel(library().knn_select_f64, clouds * n, clouds * n * m, n, m, k, int(exclude_self),
+              _p(gram), _p(row_norm), _p(col_term), _p(out))
+    return out
+
+
+def knn_select_points(x: Tensor, y_t: Tensor, row_norm: Tensor, col_term: Tensor, k: int,
+                      exclude_self: bool) -> Tensor:
+    """As :func:`knn_select` for low-dimensional float64 points x (C, N, D), y_t (C, D, M): the
+    inner products are formed inside the kernel, with no GEMM and no (N, M) matrix."""
+    clouds, n, dim = x.shape
+    m = y_t.shape[2]
+    x, y_t, row_norm, col_term = x.contiguous(), y_t.contiguous(), row_norm.contiguous(), col_term.contiguous()
+    out = torch.empty(clouds, n, k, dtype=torch.long)
+    _parallel(library().knn_select_points_f64, clouds * n, clouds * n * m * dim, n, m, dim, k,
+              int(exclude_self), _p(x), _p(y_t), _p(row_norm), _p(col_term), _p(out))
+    return out

@@ -14,7 +14,12 @@
  *   - forwards split rows across threads, backwards split columns: every output and every gradient
  *     element is accumulated by one thread in row order, so results do not depend on the thread
  *     count.
- * Indices are int64 rows of the flattened (B*M, C) source; the caller checks their range.
+ * Indices are int64 rows of the flattened (B*M, C) source; the caller checks their range. The
+ * support features may be a column slice of a wider matrix: `ss` is their row stride (elements);
+ * every other array is contiguous.
+ * Loop order: rows outer, then blocks of columns, then neighbours. Tiling rows so that a block of
+ * support rows stays in L2 was measured slower here (CPU time, interleaved: forward 108 vs 125 ms,
+ * backward 214 vs 373 ms with column blocks); the hardware prefetchers prefer the plain order.
  */
 #include <math.h>
 #include <stdint.h>
@@ -28,7 +33,7 @@ static inline T pre_##S(const T *d, const T *kernel, int64_t sc, int64_t c) {   
 }                                                                                                   \
                                                                                                     \
 int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T *dirs,              \
-                         const T *kernel, const int64_t *idx, const T *support, T *out,             \
+                         const T *kernel, const int64_t *idx, const T *support, int64_t ss, T *out, \
                          uint8_t *winner) {                                                         \
     int32_t win[BLOCK];                                                                             \
     for (int64_t r = r0; r < r1; ++r) {                                                             \
@@ -41,7 +46,7 @@ int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T 
             const T *kc = kernel + c0;                                                              \
             for (int64_t j = 0; j < k; ++j) {                                                       \
                 const T *dj = d + 3 * j;                                                            \
-                const T *s = support ? support + nb[j] * sc + c0 : NULL;                            \
+                const T *s = support ? support + nb[j] * ss + c0 : NULL;                            \
                 /* j = 0 initialises; the branches are loop-invariant, the inner loops branch-free */ \
                 if (s && j == 0)                                                                    \
                     for (int64_t c = 0; c < n; ++c) {                                               \
@@ -82,7 +87,8 @@ int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T 
                                                                                                     \
 int response_backward_##S(int64_t c0, int64_t c1, int64_t rows, int64_t k, int64_t sc,             \
                           const T *dirs, const T *kernel, const int64_t *idx, const uint8_t *winner,\
-                          const T *support, const T *grad_out, T *grad_kernel, T *grad_support) {   \
+                          const T *support, int64_t ss, const T *grad_out, T *grad_kernel,          \
+                          T *grad_support) {                                                        \
     double *acc = NULL;                                                                             \
     const int64_t n = c1 - c0;                                                                      \
     if (grad_kernel) {                                                                              \
@@ -98,9 +104,8 @@ int response_backward_##S(int64_t c0, int64_t c1, int64_t rows, int64_t k, int64
             const T pre = pre_##S(dj, kernel, sc, c);                                               \
             T g = grad_out[r * sc + c];                                                             \
             if (support) {                                                                          \
-                const int64_t src = nb[j] * sc + c;                                                 \
-                if (grad_support) grad_support[src] += g * (pre < 0 ? (T)0 : pre);                  \
-                g *= support[src];                                                                  \
+                if (grad_support) grad_support[nb[j] * sc + c] += g * (pre < 0 ? (T)0 : pre);       \
+                g *= support[nb[j] * ss + c];                                                       \
             }                                                                                       \
             if (acc && pre > 0) {                                                                   \
                 acc[c - c0] += (double)(g * dj[0]);                                                 \
@@ -166,3 +171,16 @@ DEFINE_KERNELS(double, f64, fma)
 
 /* The source version the loader checks, so a stale cached build is never used. */
 int hspose_native_abi(void) { return 1; }
+
+/* out[r, :] += source[index[r], :] for rows [r0, r1): the upsampling gather and the sum in one pass. */
+#define DEFINE_GATHER_ADD(T, S)                                                                     \
+int gather_add_##S(int64_t r0, int64_t r1, int64_t ch, T *out, const T *source, const int64_t *index) { \
+    for (int64_t r = r0; r < r1; ++r) {                                                             \
+        T *o = out + r * ch;                                                                        \
+        const T *s = source + index[r] * ch;                                                        \
+        for (int64_t c = 0; c < ch; ++c) o[c] += s[c];                                              \
+    }                                                                                               \
+    return 0;                                                                                       \
+}
+DEFINE_GATHER_ADD(float, f32)
+DEFINE_GATHER_ADD(double, f64)
