@@ -133,8 +133,9 @@ class GraphConv3d(nn.Module):
         """
         transformed = torch.addmm(self.bias, features.reshape(-1, self.in_channels), self.weights)
         transformed = transformed.view(*features.shape[:2], -1)
-        center = transformed[..., : self.out_channels]
-        support = transformed[..., self.out_channels:]
+        # split, not two slices: its backward writes the (B, N, (S+1)·C) gradient once (one cat)
+        # where each slice's backward zero-fills and copies a tensor of that size.
+        center, support = transformed.split([self.out_channels, transformed.shape[-1] - self.out_channels], -1)
         return center + graph_conv_response(
             neighbor_directions(points, neighbors),
             F.normalize(self.directions, dim=0),

@@ -67,9 +67,9 @@ class SplitLinear(nn.Module):
             return F.linear(parts, self.weight, self.bias)
         if len(parts) != len(self.in_parts):
             raise ValueError(f"SplitLinear expects {len(self.in_parts)} parts, got {len(parts)}")
-        starts = [0]
-        for c in self.in_parts:
-            starts.append(starts[-1] + c)
+        # One split of the weight: its backward assembles the weight gradient once, where a slice
+        # per part would zero-fill and copy a full-size gradient for each.
+        part_weights = self.weight.split(self.in_parts, dim=1)
         # Group the parts by resolution: per point, per object, and one group per upsampling index
         # (parts copied through the same index are multiplied together before one gather).
         groups: dict[object, tuple[list[Tensor], list[Tensor], Tensor | None]] = {}
@@ -80,7 +80,7 @@ class SplitLinear(nn.Module):
             key = ("up", id(part.index)) if isinstance(part, Upsampled) else ("point" if part.dim() == 3 else "object")
             entry = groups.setdefault(key, ([], [], part.index if isinstance(part, Upsampled) else None))
             entry[0].append(features)
-            entry[1].append(self.weight[:, starts[p]:starts[p + 1]])
+            entry[1].append(part_weights[p])
         out = None
         per_object = self.bias
         coarse = []

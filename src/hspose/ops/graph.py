@@ -99,22 +99,23 @@ def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
 
 
 class _AddUpsampled(torch.autograd.Function):
-    """out += source[index] in place over flat rows (native: one pass); the backward passes the
-    gradient through to ``out`` and sums rows back into ``source`` with one ``index_add_``."""
+    """out (B, N, C) += source[index] in place over flat rows (native: one pass); the backward passes
+    the gradient through to ``out`` and sums rows back into ``source`` with one ``index_add_``.
+    ``out`` itself (not a view of it) is the dirty input, so autograd needs no CopySlices."""
 
     @staticmethod
     def forward(ctx, out: Tensor, source: Tensor, index: Tensor):
         ctx.mark_dirty(out)
         ctx.save_for_backward(index)
         ctx.num_rows = source.shape[0]
-        native.gather_add_(out, source, index)
+        native.gather_add_(out.view(-1, out.shape[-1]), source, index)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         (index,) = ctx.saved_tensors
-        grad = grad.contiguous()
-        grad_source = grad.new_zeros(ctx.num_rows, grad.shape[1]).index_add_(0, index, grad)
+        rows = grad.reshape(-1, grad.shape[-1]).contiguous()
+        grad_source = rows.new_zeros(ctx.num_rows, rows.shape[1]).index_add_(0, index, rows)
         return grad, grad_source, None
 
 
@@ -134,6 +135,4 @@ def add_upsampled_(out: Tensor, features: Tensor, nearest: Tensor) -> Tensor:
     if not (out.is_contiguous() and native.supports(out, features)):
         return out.add_(upsample_nearest(features, nearest))
     flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
-    rows = features.reshape(b * m, c).contiguous()
-    _AddUpsampled.apply(out.view(b * n, c), rows, flat)
-    return out
+    return _AddUpsampled.apply(out, features.reshape(b * m, c).contiguous(), flat)
