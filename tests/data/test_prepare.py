@@ -217,3 +217,19 @@ def test_redo_prepares_everything_again(raw_tree, tmp_path, capsys):
     assert _labels(root) == good
     journal = (root / ".hspose_prepare" / "shard-0-of-1.jsonl").read_text().splitlines()
     assert len(journal) == sum(1 for _ in root.rglob("*_meta.txt"))  # the old journal was replaced
+
+
+def test_gt_pickles_are_found_once_under_each_naming(tmp_path):
+    from hspose.data.prepare_frames import FrameContext, PrepareConfig, gt_candidates
+
+    camera, real = tmp_path / "gts" / "val", tmp_path / "gts" / "real_test"
+    camera.mkdir(parents=True)
+    real.mkdir(parents=True)
+    names = ["results_val_00000_0000.pkl", "results_test_scene_1_0000.pkl", "results_real_test_scene_1_0000.pkl"]
+    for folder, name in zip((camera, real, real), names):
+        (folder / name).write_bytes(b"")
+    context = FrameContext(root=tmp_path, config=PrepareConfig(), intrinsics={}, models={}, mug_meta={},
+                           gt_dirs={("CAMERA", "val"): [camera], ("Real", "test"): [real]}, mug_handle=None)
+    # CAMERA val: SPD's and NOCS's names coincide; the file is listed (and so read) once.
+    assert gt_candidates(context, "CAMERA", "val", "val/00000/0000") == [camera / names[0]]
+    assert gt_candidates(context, "Real", "test", "test/scene_1/0000") == [real / names[1], real / names[2]]

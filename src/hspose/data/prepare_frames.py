@@ -99,13 +99,11 @@ def set_context(context: FrameContext) -> None:
 
 
 def gt_candidates(context: FrameContext, source: str, split: str, rel: str) -> list[Path]:
-    parts = rel.split("/")
-    scene, frame = parts[-2], parts[-1]
+    """The NOCS GT pickles of test frame ``rel`` in the context's GT folders: SPD's ``nocs_results``
+    name them ``results_<split>_…``, NOCS's ``gts`` ``results_<subset>_…`` (one name for CAMERA val)."""
+    scene, frame = rel.split("/")[-2:]
     subset = "val" if source == "CAMERA" else "real_test"
-    names = [
-        f"results_{'val' if source == 'CAMERA' else 'test'}_{scene}_{frame}.pkl",
-        f"results_{subset}_{scene}_{frame}.pkl",
-    ]
+    names = dict.fromkeys(f"results_{name}_{scene}_{frame}.pkl" for name in (split, subset))
     out = []
     for folder in context.gt_dirs.get((source, split), []):
         out.extend(folder / n for n in names if (folder / n).is_file())
@@ -161,9 +159,11 @@ def process_frame(task):
         "instances_dropped": [],
         "handle_checks": [],
     }
-    inputs = input_files(context, source, split, rel)
+    # The GT pickles are found once: the label is made from them and the journal stamps them.
+    gt_paths = gt_candidates(context, source, split, rel) if split in ("val", "test") else None
+    inputs = input_files(context, source, rel, gt_paths)
     try:
-        record.update(_label_frame(context, source, split, rel, prefix, record))
+        record.update(_label_frame(context, source, split, rel, prefix, record, gt_paths))
     except (ValueError, FileNotFoundError) as error:
         record["reason"] = str(error)
     record["files"] = {**inputs, **(stamps(context.root, [label_path(context.root, source, rel)])
@@ -271,13 +271,13 @@ def _instance_coords(key, candidate: Candidate, coord: np.ndarray):
     return v, u, coord_values(coord[v, u]) - 0.5
 
 
-def _label_frame(context: FrameContext, source, split, rel, prefix, record) -> dict:
+def _label_frame(context: FrameContext, source, split, rel, prefix, record, gt_paths: list[Path] | None) -> dict:
+    """Write the frame's label; ``gt_paths`` are its GT pickles (a test split) or None (a train split)."""
     key = (source, split)
     images = _read_frame(prefix)
     candidates = _select_instances(context, key, prefix, images, record["instances_dropped"])
     rng = np.random.default_rng(frame_seed(context.config.seed, f"{source}/{rel}"))
-    test_split = split in ("val", "test")
-    gt = read_gt(context, source, split, rel) if test_split else None
+    gt = read_gt(context, source, split, rel, gt_paths) if gt_paths is not None else None
     used_gt, rows = set(), []
     for candidate in candidates:
         entry = candidate.entry
@@ -297,12 +297,13 @@ def _label_frame(context: FrameContext, source, split, rel, prefix, record) -> d
                              fitted.rotation, translation, handle, candidate.count, 2 * np.abs(points).max(axis=0)))
     if not rows:
         raise ValueError(f"{prefix}: no instance left after pose fitting")
-    write_label(label_path(context.root, source, rel), rows, test_split)
+    write_label(label_path(context.root, source, rel), rows, gt_paths is not None)
     return {"kept": True}
 
 
-def read_gt(context, source, split, rel):
-    paths = gt_candidates(context, source, split, rel)
+def read_gt(context, source, split, rel, paths: list[Path]):
+    """The GT pickles ``paths`` of one frame merged: the first file to give a ``gt_*`` key wins, a
+    file with another instance count than the first is skipped."""
     if not paths:
         folders = ", ".join(str(p) for p in context.gt_dirs.get((source, split), [])) or "none found"
         raise FileNotFoundError(f"no NOCS GT pickle for {source}/{rel} (searched: {folders})")
@@ -319,9 +320,7 @@ def read_gt(context, source, split, rel):
     return merged
 
 
-def input_files(context: FrameContext, source: str, split: str, rel: str) -> dict:
+def input_files(context: FrameContext, source: str, rel: str, gt_paths: list[Path] | None) -> dict:
     """Stamps of everything a frame's label is made from: its images and meta, and its GT pickles."""
     paths = [frame_file(context.root, source, rel, suffix) for suffix in FRAME_INPUTS]
-    if split in ("val", "test"):
-        paths += gt_candidates(context, source, split, rel)
-    return stamps(context.root, paths)
+    return stamps(context.root, paths + (gt_paths or []))
