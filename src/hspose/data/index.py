@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from hspose.categories import MUG_ID, from_nocs_class_id
-from hspose.data.layout import INDEX_CACHE_DIR, MODEL_PICKLES, label_path, model_pickle_path
+from hspose.data.layout import INDEX_CACHE_DIR, MODEL_PICKLES, file_stamp, label_path, model_pickle_path
 from hspose.data.nocs import mug_handle_lookup, read_label
 from hspose.fileio import atomic_write_bytes
 
@@ -106,22 +106,17 @@ def build_index(root: Path, source: str, split: str, frames: list[str], models: 
     return InstanceIndex(**arrays, model_names=model_names, excluded=excluded)
 
 
-def _stamp(path: Path) -> list:
-    stat = path.stat()
-    return [stat.st_size, stat.st_mtime_ns]
-
-
 def cache_path(root: Path, source: str, split: str, list_file: Path, frames: list[str], *, min_points: int,
                handle_mode: str, handle_file: Path | None) -> Path:
     digest = hashlib.sha256()
     header = {"version": INDEX_VERSION, "source": source, "split": split, "min_points": min_points,
-              "handle_mode": handle_mode, "handle_table": _stamp(handle_file) if handle_file is not None else None,
-              "models": _stamp(model_pickle_path(root, source, split)), "list": _stamp(list_file)}
+              "handle_mode": handle_mode, "handle_table": file_stamp(handle_file) if handle_file is not None else None,
+              "models": file_stamp(model_pickle_path(root, source, split)), "list": file_stamp(list_file)}
     digest.update(json.dumps(header, sort_keys=True).encode())
     for rel in frames:
         path = label_path(root, source, rel)
         try:
-            digest.update(f"{rel}:{_stamp(path)}\n".encode())
+            digest.update(f"{rel}:{file_stamp(path)}\n".encode())
         except FileNotFoundError:
             raise FileNotFoundError(f"label not found: {path} (run hspose prepare)") from None
     name = f"{source}_{split}_{list_file.stem}_{digest.hexdigest()[:20]}.npz"

@@ -24,6 +24,7 @@ __all__ = [
     "COORD",
     "META",
     "COLOR",
+    "file_stamp",
     "frame_file",
     "label_path",
     "list_path",
@@ -58,6 +59,12 @@ MUG_META = "mug_meta.pkl"  # under obj_models/
 # Per-frame file suffixes.
 LABEL, MASK, DEPTH, COORD = "_label.pkl", "_mask.png", "_depth.png", "_coord.png"
 META, COLOR = "_meta.txt", "_color.png"
+
+
+def file_stamp(path: Path) -> list[int]:
+    """[size, mtime_ns]: how the index cache and prepare's journal tell a changed file (one ``stat``)."""
+    stat = Path(path).stat()
+    return [stat.st_size, stat.st_mtime_ns]
 
 
 def frame_file(root: Path, source: str, rel: str, suffix: str) -> Path:

@@ -13,7 +13,7 @@ import logging
 import os
 from pathlib import Path
 
-from hspose.data.layout import PREPARE_STATE_DIR, label_path
+from hspose.data.layout import PREPARE_STATE_DIR, file_stamp, label_path
 from hspose.data.nocs import read_label
 from hspose.fileio import parallel_map
 
@@ -39,13 +39,12 @@ def read_journal(path: Path) -> dict:
 
 
 def stamps(root: Path, paths) -> dict:
-    """{path relative to root (GT folders may lie beside it): [size, mtime_ns], or None when missing}."""
+    """{path relative to root (GT folders may lie beside it): its :func:`file_stamp`, or None when missing}."""
     out = {}
     for path in paths:
         name = Path(os.path.relpath(path, root)).as_posix()
         try:
-            stat = Path(path).stat()
-            out[name] = [stat.st_size, stat.st_mtime_ns]
+            out[name] = file_stamp(path)
         except FileNotFoundError:
             out[name] = None
     return out
