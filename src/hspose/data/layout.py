@@ -11,6 +11,8 @@ from pathlib import Path
 
 __all__ = [
     "SPLITS",
+    "TEST_SPLITS",
+    "NOCS_SUBSETS",
     "MODEL_PICKLES",
     "LIST_FILES",
     "CAMERA_DEPTHS",
@@ -28,7 +30,10 @@ __all__ = [
     "frame_file",
     "label_path",
     "list_path",
+    "list_all_path",
+    "model_dir",
     "model_pickle_path",
+    "mug_meta_path",
     "mug_handle_path",
     "depth_image_path",
     "check_source",
@@ -37,6 +42,15 @@ __all__ = [
 ]
 
 SPLITS = (("CAMERA", "train"), ("CAMERA", "val"), ("Real", "train"), ("Real", "test"))
+TEST_SPLITS = ("val", "test")  # their labels come from the NOCS GT pickles and carry poses and sizes
+# (source, split) → NOCS's subset name: the raw meshes lie in obj_models/<subset>/, the GT pickles in
+# gts/<subset>/ and (SPD's download) results/nocs_results/<subset>/.
+NOCS_SUBSETS = {
+    ("CAMERA", "train"): "train",
+    ("CAMERA", "val"): "val",
+    ("Real", "train"): "real_train",
+    ("Real", "test"): "real_test",
+}
 # (source, split) → model-point pickle and list file, as SPD's preprocessing names them.
 MODEL_PICKLES = {
     ("CAMERA", "train"): "camera_train.pkl",
@@ -80,8 +94,22 @@ def list_path(root: Path, source: str, split: str) -> Path:
     return Path(root) / source / LIST_FILES[(source, split)]
 
 
+def list_all_path(root: Path, source: str, split: str) -> Path:
+    """Every frame ``prepare`` found, before filtering (the list file holds the kept ones)."""
+    return Path(root) / source / f"{split}_list_all.txt"
+
+
+def model_dir(root: Path) -> Path:
+    """``obj_models/``: the raw meshes (under NOCS's subset folders) and the model pickles."""
+    return Path(root) / "obj_models"
+
+
 def model_pickle_path(root: Path, source: str, split: str) -> Path:
-    return Path(root) / "obj_models" / MODEL_PICKLES[(source, split)]
+    return model_dir(root) / MODEL_PICKLES[(source, split)]
+
+
+def mug_meta_path(root: Path) -> Path:
+    return model_dir(root) / MUG_META
 
 
 def mug_handle_path(root: Path) -> Path:

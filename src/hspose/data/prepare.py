@@ -25,17 +25,23 @@ import numpy as np
 from hspose.data.camera import intrinsics_for
 from hspose.data.layout import (
     COLOR,
+    COORD,
     DEPTH,
     LABEL,
-    LIST_FILES,
     MASK,
     META,
     MODEL_PICKLES,
-    MUG_META,
+    NOCS_SUBSETS,
     PREPARE_MANIFEST,
     PREPARE_STATE_DIR,
     SPLITS,
+    TEST_SPLITS,
+    list_all_path,
+    list_path,
+    model_dir,
+    model_pickle_path,
     mug_handle_path,
+    mug_meta_path,
 )
 from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_handle, read_mug_meta, write_list
 from hspose.data.prepare_frames import (
@@ -72,9 +78,10 @@ def _frames_on_disk(root: Path, source: str, split: str) -> list[str]:
 
 
 def _read_extents(root: Path) -> dict:
+    """Real meshes' metric box extents (``<name>.txt`` beside ``<name>.obj``), by model name."""
     out = {}
-    for subset in ("real_train", "real_test"):
-        for txt in (root / "obj_models" / subset).glob("*.txt"):
+    for key in (k for k in SPLITS if k[0] == "Real"):
+        for txt in (model_dir(root) / NOCS_SUBSETS[key]).glob("*.txt"):
             try:
                 out[txt.stem] = np.loadtxt(txt).reshape(3)
             except ValueError:
@@ -83,19 +90,10 @@ def _read_extents(root: Path) -> dict:
 
 
 def _gt_dirs(root: Path) -> dict:
-    found = {}
-    for key, subsets in ((("CAMERA", "val"), ("val",)), (("Real", "test"), ("real_test",))):
-        dirs = []
-        for base in (
-            root / "results" / "nocs_results",
-            root.parent / "results" / "nocs_results",
-            root / "gts",
-        ):
-            for subset in subsets:
-                if (base / subset).is_dir():
-                    dirs.append(base / subset)
-        found[key] = dirs
-    return found
+    """(source, split) of each test split → the folders holding its GT pickles, in the order read."""
+    bases = (root / "results" / "nocs_results", root.parent / "results" / "nocs_results", root / "gts")
+    return {key: [base / NOCS_SUBSETS[key] for base in bases if (base / NOCS_SUBSETS[key]).is_dir()]
+            for key in SPLITS if key[1] in TEST_SPLITS}
 
 
 def _is_preprocessed(root: Path) -> bool:
@@ -105,11 +103,11 @@ def _is_preprocessed(root: Path) -> bool:
     if not present:
         return False
     for source, split in present:
-        if not (root / source / LIST_FILES[(source, split)]).is_file():
+        if not list_path(root, source, split).is_file():
             return False
-        if not (root / "obj_models" / MODEL_PICKLES[(source, split)]).is_file():
+        if not model_pickle_path(root, source, split).is_file():
             return False
-        if any((root / source / split).glob("*/*_coord.png")):
+        if any((root / source / split).glob(f"*/*{COORD}")):
             return False
     return True
 
@@ -121,12 +119,12 @@ def validate(root: Path, progress: bool = True) -> dict:
     for source, split in SPLITS:
         if not (root / source / split).is_dir():
             continue
-        list_path = root / source / LIST_FILES[(source, split)]
+        listed = list_path(root, source, split)
         try:
-            frames = read_list(list_path)
-            models = read_model_points(root / "obj_models" / MODEL_PICKLES[(source, split)])
+            frames = read_list(listed)
+            models = read_model_points(model_pickle_path(root, source, split))
         except (ValueError, FileNotFoundError) as error:
-            problems.append({"file": str(list_path), "reason": str(error)})
+            problems.append({"file": str(listed), "reason": str(error)})
             continue
         counts[f"{source}/{split}"] = len(frames)
         from tqdm import tqdm
@@ -143,7 +141,7 @@ def validate(root: Path, progress: bool = True) -> dict:
                     raise ValueError(
                         f"{prefix}{LABEL}: models not in {MODEL_PICKLES[(source, split)]}: {missing}"
                     )
-                if split in ("val", "test") and not set(TEST_LABEL_KEYS) <= set(label):
+                if split in TEST_SPLITS and not set(TEST_LABEL_KEYS) <= set(label):
                     raise ValueError(f"{prefix}{LABEL}: test label lacks poses/size")
             except (ValueError, FileNotFoundError) as error:
                 problems.append({"file": str(prefix), "reason": str(error)})
@@ -213,15 +211,15 @@ def _frame_context(root: Path, config: PrepareConfig, intrinsics: dict | None) -
     models = {}
     for key in SPLITS:
         if (root / key[0] / key[1]).is_dir():
-            path = root / "obj_models" / MODEL_PICKLES[key]
+            path = model_pickle_path(root, *key)
             models[key] = read_model_points(path) if path.is_file() else {}
-    mug_meta_path, handle_path = root / "obj_models" / MUG_META, mug_handle_path(root)
+    meta_path, handle_path = mug_meta_path(root), mug_handle_path(root)
     return FrameContext(
         root=root,
         config=config,
         intrinsics=intrinsics or {s: intrinsics_for(root, s) for s in ("Real", "CAMERA")},
         models=models,
-        mug_meta=read_mug_meta(mug_meta_path) if mug_meta_path.is_file() else {},
+        mug_meta=read_mug_meta(meta_path) if meta_path.is_file() else {},
         gt_dirs=_gt_dirs(root),
         mug_handle=read_mug_handle(handle_path) if handle_path.is_file() else None,
         model_extents=_read_extents(root),
@@ -243,10 +241,10 @@ def _finish(root: Path, records: list[dict], all_frames: dict, extra: dict) -> d
     checks = {}
     for key, frames in all_frames.items():
         source, split = key
-        write_list(root / source / f"{split}_list_all.txt", frames)
+        write_list(list_all_path(root, source, split), frames)
         results = {r["frame"]: r for r in by_key.get(key, [])}
         kept = [f for f in frames if results.get(f, {}).get("kept")]
-        write_list(root / source / LIST_FILES[key], kept)
+        write_list(list_path(root, source, split), kept)
         manifest["splits"][f"{source}/{split}"] = {"frames": len(frames), "kept": len(kept)}
         for f in frames:
             r = results.get(f)

@@ -18,7 +18,17 @@ import numpy as np
 
 from hspose.categories import MUG_ID, NUM_CATEGORIES, from_nocs_class_id
 from hspose.data.camera import load_depth
-from hspose.data.layout import COORD, DEPTH, MASK, META, MODEL_PICKLES, frame_file, label_path
+from hspose.data.layout import (
+    COORD,
+    DEPTH,
+    MASK,
+    META,
+    MODEL_PICKLES,
+    NOCS_SUBSETS,
+    TEST_SPLITS,
+    frame_file,
+    label_path,
+)
 from hspose.data.nocs import (
     BACKGROUND_ID,
     MetaEntry,
@@ -102,8 +112,7 @@ def gt_candidates(context: FrameContext, source: str, split: str, rel: str) -> l
     """The NOCS GT pickles of test frame ``rel`` in the context's GT folders: SPD's ``nocs_results``
     name them ``results_<split>_…``, NOCS's ``gts`` ``results_<subset>_…`` (one name for CAMERA val)."""
     scene, frame = rel.split("/")[-2:]
-    subset = "val" if source == "CAMERA" else "real_test"
-    names = dict.fromkeys(f"results_{name}_{scene}_{frame}.pkl" for name in (split, subset))
+    names = dict.fromkeys(f"results_{name}_{scene}_{frame}.pkl" for name in (split, NOCS_SUBSETS[(source, split)]))
     out = []
     for folder in context.gt_dirs.get((source, split), []):
         out.extend(folder / n for n in names if (folder / n).is_file())
@@ -160,7 +169,7 @@ def process_frame(task):
         "handle_checks": [],
     }
     # The GT pickles are found once: the label is made from them and the journal stamps them.
-    gt_paths = gt_candidates(context, source, split, rel) if split in ("val", "test") else None
+    gt_paths = gt_candidates(context, source, split, rel) if split in TEST_SPLITS else None
     inputs = input_files(context, source, rel, gt_paths)
     try:
         record.update(_label_frame(context, source, split, rel, prefix, record, gt_paths))

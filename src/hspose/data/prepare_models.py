@@ -12,7 +12,7 @@ import numpy as np
 
 from hspose.categories import CATEGORIES, MUG_ID
 from hspose.data.geometry import farthest_point_sampling, load_obj, sample_surface
-from hspose.data.layout import MUG_META
+from hspose.data.layout import MODEL_PICKLES, NOCS_SUBSETS, SPLITS, model_dir, mug_meta_path
 from hspose.data.nocs import read_mug_meta, write_pickle
 from hspose.data.prepare_frames import PrepareConfig, frame_seed
 from hspose.fileio import parallel_map
@@ -24,15 +24,15 @@ MUG_SYNSET = CATEGORIES[MUG_ID].synset
 
 
 def _model_sources(root: Path):
-    """(pickle name, model name, obj path, extents or None, is_mug) for every raw mesh found."""
-    models = root / "obj_models"
-    for subset, pickle_name in (("real_train", "real_train.pkl"), ("real_test", "real_test.pkl")):
-        for obj in sorted((models / subset).glob("*.obj")):
-            yield pickle_name, obj.stem, obj, obj.with_suffix(".txt"), obj.stem.startswith("mug")
-    for subset, pickle_name in (("train", "camera_train.pkl"), ("val", "camera_val.pkl")):
-        for obj in sorted((models / subset).glob("*/*/model.obj")):
+    """(pickle name, model name, obj path, extents or None, is_mug) for every raw mesh found: Real's
+    ``<subset>/<name>.obj`` with its extents, then CAMERA's ``<subset>/<synset>/<name>/model.obj``."""
+    for key in (k for k in SPLITS if k[0] == "Real"):
+        for obj in sorted((model_dir(root) / NOCS_SUBSETS[key]).glob("*.obj")):
+            yield MODEL_PICKLES[key], obj.stem, obj, obj.with_suffix(".txt"), obj.stem.startswith("mug")
+    for key in (k for k in SPLITS if k[0] == "CAMERA"):
+        for obj in sorted((model_dir(root) / NOCS_SUBSETS[key]).glob("*/*/model.obj")):
             synset, name = obj.parent.parent.name, obj.parent.name
-            yield pickle_name, name, obj, None, synset == MUG_SYNSET
+            yield MODEL_PICKLES[key], name, obj, None, synset == MUG_SYNSET
 
 
 def _model_task(task):
@@ -69,14 +69,14 @@ def prepare_models(root, *, workers: int = 1, config: PrepareConfig | None = Non
 
     Pickles that exist are kept (resume) unless ``redo``. Returns the list of dropped models (name, reason)."""
     root, config = Path(root), config or PrepareConfig()
-    out_dir = root / "obj_models"
+    out_dir, meta_path = model_dir(root), mug_meta_path(root)
     sources = [s for s in _model_sources(root) if redo or not (out_dir / s[0]).is_file()]
     if not sources:
         return []
     tasks = [(*s, config) for s in sources]
     results = list(parallel_map(_model_task, tasks, workers=workers, progress=progress, desc="models"))
     tables: dict[str, dict] = {}
-    mug_meta = read_mug_meta(out_dir / MUG_META) if (out_dir / MUG_META).is_file() and not redo else {}
+    mug_meta = read_mug_meta(meta_path) if meta_path.is_file() and not redo else {}
     dropped = []
     for pickle_name, name, points, meta, error in results:
         tables.setdefault(pickle_name, {})
@@ -88,5 +88,5 @@ def prepare_models(root, *, workers: int = 1, config: PrepareConfig | None = Non
             mug_meta[name] = meta
     for pickle_name, table in tables.items():
         write_pickle(out_dir / pickle_name, dict(sorted(table.items())))
-    write_pickle(out_dir / MUG_META, {k: [np.asarray(v[0]), float(v[1])] for k, v in mug_meta.items()})
+    write_pickle(meta_path, {k: [np.asarray(v[0]), float(v[1])] for k, v in mug_meta.items()})
     return dropped
