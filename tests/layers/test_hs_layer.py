@@ -67,3 +67,21 @@ def test_bad_context():
         HSLayer(2, 2, context="median")
     with pytest.raises(ValueError, match="position neighbours"):
         global_context(torch.randn(1, 4, 2), "orl")
+
+
+@pytest.mark.parametrize("relu", [True, False])
+def test_channel_last_batch_norm_matches_the_official_transposed_one(relu):
+    from hspose.layers.norm import batch_norm_relu
+
+    x = torch.randn(3, 20, 6, dtype=torch.float64, requires_grad=True)
+    ours, official = torch.nn.BatchNorm1d(6).double(), torch.nn.BatchNorm1d(6).double()
+    y = batch_norm_relu(ours, x, relu)
+    reference = official(x.transpose(1, 2)).transpose(1, 2)
+    reference = reference.relu() if relu else reference
+    torch.testing.assert_close(y, reference)
+    torch.testing.assert_close(ours.running_mean, official.running_mean)
+    torch.testing.assert_close(ours.running_var, official.running_var)
+    weights = torch.randn_like(y)
+    (grad,) = torch.autograd.grad((y * weights).sum(), x)
+    (grad_reference,) = torch.autograd.grad((reference * weights).sum(), x)
+    torch.testing.assert_close(grad, grad_reference)

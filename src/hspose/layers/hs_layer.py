@@ -13,6 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from hspose.layers.graph_conv import GraphConv3d, SurfaceConv3d
+from hspose.layers.norm import batch_norm_relu
 from hspose.layers.split_linear import SplitLinear
 from hspose.ops.graph import neighborhood_max
 
@@ -118,8 +119,5 @@ class HSBlock:
         else:
             x = self.layer(points, features, neighbors, context_neighbors)
         if self.norm is not None:
-            # Channel-last BN over (B·N, C): the same statistics as the official bn(x.transpose(1, 2)).
-            # Its backward reads its input, never its output, so the ReLU may run in place.
-            x = self.norm(x.reshape(-1, x.shape[-1])).view_as(x)
-            return x.relu_() if self.relu else x
+            return batch_norm_relu(self.norm, x, self.relu)
         return torch.relu(x) if self.relu else x

@@ -12,14 +12,10 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
+from hspose.layers.norm import batch_norm_relu
 from hspose.layers.split_linear import Part, SplitLinear
 
 __all__ = ["PooledRegressionHead", "ReconstructionHead", "BoxFaceHead", "PointMLP"]
-
-
-def _bn_relu(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
-    # In place: BatchNorm's backward reads its input, never its output, so the ReLU may overwrite it.
-    return bn(x.reshape(-1, x.shape[-1])).relu_().view_as(x)
 
 
 class PooledRegressionHead(nn.Module):
@@ -45,8 +41,8 @@ class PooledRegressionHead(nn.Module):
 
     def forward(self, features: Tensor | Sequence[Part]) -> Tensor:
         """(B, N, in), or its parts (see SplitLinear) → (B, out)."""
-        x = _bn_relu(self.bn2, self.conv2(_bn_relu(self.bn1, self.conv1(features)))).amax(dim=1)
-        x = self.bn3(self.conv3(x)).relu()
+        x = batch_norm_relu(self.bn2, self.conv2(batch_norm_relu(self.bn1, self.conv1(features)))).amax(dim=1)
+        x = batch_norm_relu(self.bn3, self.conv3(x))
         return self.conv4(self.dropout(x))
 
 
@@ -61,9 +57,9 @@ class PointMLP(nn.Module):
         self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths)
 
     def forward(self, x: Tensor | Sequence[Part]) -> Tensor:
-        x = _bn_relu(self.norms[0], self.linears[0](x))
+        x = batch_norm_relu(self.norms[0], self.linears[0](x))
         for linear, norm in zip(self.linears[1:], self.norms[1:]):
-            x = _bn_relu(norm, linear(x))
+            x = batch_norm_relu(norm, linear(x))
         return x
 
 
