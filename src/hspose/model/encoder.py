@@ -53,10 +53,9 @@ class EncoderFeatures(NamedTuple):
                 Upsampled(self.f4, self.upsample2)]
 
     def per_point(self) -> Tensor:
-        """(B, N, 1280) concatenation in the official order."""
-        return torch.cat(
-            [self.f0, self.f1, upsample_nearest(torch.cat([self.f2, self.f3], -1), self.upsample1),
-             upsample_nearest(self.f4, self.upsample2)], dim=-1)
+        """(B, N, 1280): :meth:`parts` copied to every point and concatenated."""
+        return torch.cat([upsample_nearest(part.features, part.index) if isinstance(part, Upsampled) else part
+                          for part in self.parts()], dim=-1)
 
 
 class HSEncoder(nn.Module):
