@@ -48,7 +48,6 @@ class GlobalContext(nn.Module):
         if mode not in CONTEXTS[1:]:
             raise ValueError(f"context must be one of {CONTEXTS[1:]}, got {mode!r}")
         self.mode = mode
-        self.channels = channels
         self.linear = SplitLinear((channels, channels), channels, bias=False)
 
     def forward(self, features: Tensor, neighbors: Tensor | None = None) -> Tensor:

@@ -30,7 +30,6 @@ class PooledRegressionHead(nn.Module):
         super().__init__()
         h1, h2, h3 = hidden
         self.conv1 = SplitLinear(in_parts, h1)
-        self.in_channels = self.conv1.in_features
         self.conv2 = nn.Linear(h1, h2)
         self.conv3 = nn.Linear(h2, h3)
         self.conv4 = nn.Linear(h3, out_channels)
@@ -85,8 +84,6 @@ class BoxFaceHead(nn.Module):
     def __init__(self, global_channels: int = 512, point_channels: int = 256,
                  hidden: tuple[int, int, int] = (512, 256, 128)):
         super().__init__()
-        self.global_channels = global_channels
-        self.point_channels = point_channels
         self.mlp = PointMLP((global_channels, point_channels, 3), hidden)
         self.out = nn.Linear(hidden[-1], 30)
 
