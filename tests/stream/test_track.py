@@ -2,8 +2,15 @@
 
 import numpy as np
 import pytest
+import torch
 
-from hspose.stream.track import PoseTracker, box_iou, chordal_mean, rotation_angle_deg
+from hspose.geometry.rotation import rotation_angle_deg
+from hspose.stream.track import PoseTracker, box_iou, chordal_mean
+
+
+def angles_deg(a, b) -> np.ndarray:
+    """Geodesic angles between two (lists of) float64 rotation matrices."""
+    return rotation_angle_deg(torch.tensor(np.asarray(a)), torch.tensor(np.asarray(b))).numpy()
 
 
 def rotation_about(axis, angle):
@@ -24,8 +31,8 @@ def test_chordal_mean_of_two_rotations_lies_on_their_geodesic():
     np.testing.assert_allclose(mean @ mean.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(mean) == pytest.approx(1.0)
     # equal weights: the midpoint of the geodesic, 0.4 rad from each end
-    assert rotation_angle_deg(a, mean) == pytest.approx(np.degrees(0.4), abs=1e-9)
-    assert rotation_angle_deg(b, mean) == pytest.approx(np.degrees(0.4), abs=1e-9)
+    assert angles_deg(a, mean) == pytest.approx(np.degrees(0.4), abs=1e-9)
+    assert angles_deg(b, mean) == pytest.approx(np.degrees(0.4), abs=1e-9)
     np.testing.assert_allclose(mean, a @ rotation_about([0, 1, 0], 0.4), atol=1e-12)
 
 
@@ -59,7 +66,7 @@ def test_smoothing_lowers_the_pose_jitter_of_a_known_trajectory():
     warm = slice(5, None)
 
     def errors(rs, ts):
-        rot = np.array([rotation_angle_deg(a, b) for a, b in zip(rs, true_r)])[warm]
+        rot = angles_deg(rs, true_r)[warm]
         trans = np.linalg.norm(np.array(ts) - np.array(true_t), axis=1)[warm]
         return rot.mean(), np.sqrt((trans ** 2).mean())
 
@@ -75,8 +82,8 @@ def test_smoothing_lowers_the_pose_jitter_of_a_known_trajectory():
     assert smooth_rot < 0.75 * raw_rot
     assert smooth_trans < 0.75 * raw_trans
     assert jitter(smooth_t) < 0.5 * jitter(obs_t)
-    raw_steps = [rotation_angle_deg(a, b) for a, b in zip(obs_r[:-1], obs_r[1:])]
-    smooth_steps = [rotation_angle_deg(a, b) for a, b in zip(smooth_r[:-1], smooth_r[1:])]
+    raw_steps = angles_deg(obs_r[:-1], obs_r[1:])
+    smooth_steps = angles_deg(smooth_r[:-1], smooth_r[1:])
     assert np.mean(smooth_steps[5:]) < 0.5 * np.mean(raw_steps[5:])
 
 
@@ -97,5 +104,11 @@ def test_association_by_category_and_box_and_track_expiry():
     # a jump beyond reset_distance restarts the filter at the observation
     (c2,) = tracker.update([1], [left], [eye], [t + 0.5], [s])
     np.testing.assert_allclose(c2.translation, t + 0.5)
+    # a turn beyond reset_angle (45°) restarts it too; a smaller one is smoothed
+    turned = rotation_about([0, 0, 1], np.radians(60))
+    (c3,) = tracker.update([1], [left], [turned], [t + 0.5], [s])
+    np.testing.assert_allclose(c3.rotation, turned, atol=1e-12)
+    (c4,) = tracker.update([1], [left], [turned @ rotation_about([0, 0, 1], np.radians(30))], [t + 0.5], [s])
+    assert angles_deg(turned, c4.rotation) == pytest.approx(0.5 * 30, abs=1e-6)  # alpha 0.5: half way
     with pytest.raises(ValueError, match=r"alpha must be in \(0, 1\]"):
         PoseTracker(alpha=0)

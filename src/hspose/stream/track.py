@@ -19,8 +19,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-__all__ = ["PoseTracker", "Track", "box_iou", "chordal_mean", "rotation_angle_deg"]
+from hspose.geometry.rotation import rotation_angle_deg
+
+__all__ = ["PoseTracker", "Track", "box_iou", "chordal_mean"]
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -38,11 +41,6 @@ def chordal_mean(rotations: np.ndarray, weights: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(total)
     d = np.sign(np.linalg.det(u @ vt)) or 1.0
     return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
-def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    cos = (np.trace(a.T @ b) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 @dataclass
@@ -92,8 +90,8 @@ class PoseTracker:
             r, t, s = (np.asarray(a[i], np.float64) for a in (rotations, translations, sizes))
             if i in assigned:
                 track = self.tracks[assigned[i]]
-                jump = (np.linalg.norm(t - track.translation) > self.reset_distance
-                        or rotation_angle_deg(track.rotation, r) > self.reset_angle)
+                turn = float(rotation_angle_deg(torch.tensor(track.rotation), torch.tensor(r)))
+                jump = np.linalg.norm(t - track.translation) > self.reset_distance or turn > self.reset_angle
                 a = 1.0 if jump else self.alpha
                 track.rotation = chordal_mean(np.stack([track.rotation, r]), np.array([1.0 - a, a]))
                 track.translation = track.translation + a * (t - track.translation)
