@@ -309,7 +309,7 @@ def _recorder(folder, source):
         yield frame
 
 
-def _run_stream(args, estimator, detector, min_score) -> int:
+def _run_stream(args, estimator, detector) -> int:
     import contextlib
     import sys
     from itertools import islice
@@ -335,7 +335,7 @@ def _run_stream(args, estimator, detector, min_score) -> int:
         out = stack.enter_context(open(args.out, "w")) if args.out else sys.stdout
         try:
             summary = run_stream(frames, detector, estimator, out, tracker=tracker, viz_dir=args.viz,
-                                 min_score=min_score, show=show)
+                                 min_score=args.min_score, show=show)
         except KeyboardInterrupt:
             print("\nstopped", file=sys.stderr)
             return 0
@@ -353,5 +353,5 @@ def run(args) -> int:
         args.min_score = default_score
     estimator = _estimator(args)
     if args.stream or args.realsense:
-        return _run_stream(args, estimator, detector, args.min_score)
+        return _run_stream(args, estimator, detector)
     return _run_frames(args, estimator, detector)
