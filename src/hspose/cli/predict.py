@@ -198,9 +198,10 @@ def _run_frames(args, estimator, detector) -> int:
     from tqdm import tqdm
 
     from hspose.data.camera import load_depth_input
+    from hspose.data.layout import natural_key
     from hspose.fileio import atomic_write_json
     from hspose.stream.pipeline import depth_preview, frame_record, overlay, write_png
-    from hspose.stream.sources import natural_key, read_color
+    from hspose.stream.sources import read_color
 
     K = _intrinsics(args.intrinsics)
     depth_scale = 1000.0 if args.depth_scale is None else args.depth_scale

@@ -7,6 +7,7 @@ written once. A frame is named by its source (``"CAMERA"`` or ``"Real"``) and it
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "COLOR",
     "file_stamp",
     "frame_file",
+    "natural_key",
     "label_path",
     "list_path",
     "list_all_path",
@@ -73,6 +75,11 @@ MUG_META = "mug_meta.pkl"  # under obj_models/
 # Per-frame file suffixes.
 LABEL, MASK, DEPTH, COORD = "_label.pkl", "_mask.png", "_depth.png", "_coord.png"
 META, COLOR = "_meta.txt", "_color.png"
+
+
+def natural_key(name: str) -> list:
+    """Sort key of file and frame names in natural order: ``scene_2`` before ``scene_10``."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def file_stamp(path: Path) -> list[int]:

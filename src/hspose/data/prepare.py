@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +41,7 @@ from hspose.data.layout import (
     model_pickle_path,
     mug_handle_path,
     mug_meta_path,
+    natural_key,
 )
 from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_handle, read_mug_meta, write_list
 from hspose.data.prepare_frames import (
@@ -59,10 +59,6 @@ __all__ = ["prepare", "prepare_models", "PrepareConfig", "SPLITS", "validate"]
 
 log = logging.getLogger(__name__)
 
-def _natural(text: str):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
-
-
 def _frames_on_disk(root: Path, source: str, split: str) -> list[str]:
     base = root / source / split
     if not base.is_dir():
@@ -74,7 +70,7 @@ def _frames_on_disk(root: Path, source: str, split: str) -> list[str]:
                 for suffix in (META, COLOR):
                     if p.name.endswith(suffix):
                         prefixes.add(f"{split}/{folder.name}/{p.name[: -len(suffix)]}")
-    return sorted(prefixes, key=_natural)
+    return sorted(prefixes, key=natural_key)
 
 
 def _read_extents(root: Path) -> dict:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
@@ -26,9 +25,10 @@ from typing import NamedTuple
 import numpy as np
 
 from hspose.data.camera import Intrinsics, load_depth_input, read_png
+from hspose.data.layout import natural_key
 from hspose.extras import require
 
-__all__ = ["Frame", "BadFrame", "folder_pairs", "folder_frames", "read_color", "RealSenseSource", "natural_key"]
+__all__ = ["Frame", "BadFrame", "folder_pairs", "folder_frames", "read_color", "RealSenseSource"]
 
 log = logging.getLogger(__name__)
 _COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -47,10 +47,6 @@ class BadFrame(NamedTuple):
     name: str
     error: str
     source: str = ""
-
-
-def natural_key(name: str):
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def read_color(path) -> np.ndarray:
