@@ -233,3 +233,11 @@ def test_gt_pickles_are_found_once_under_each_naming(tmp_path):
     # CAMERA val: SPD's and NOCS's names coincide; the file is listed (and so read) once.
     assert gt_candidates(context, "CAMERA", "val", "val/00000/0000") == [camera / names[0]]
     assert gt_candidates(context, "Real", "test", "test/scene_1/0000") == [real / names[1], real / names[2]]
+
+
+def test_every_layout_table_names_every_split():
+    from hspose.data.layout import LIST_FILES, MODEL_PICKLES, NOCS_SUBSETS, SPLITS, TEST_SPLITS
+
+    # prepare indexes each table by (source, split) of SPLITS; a split missing from one is a KeyError there
+    assert set(MODEL_PICKLES) == set(LIST_FILES) == set(NOCS_SUBSETS) == set(SPLITS)
+    assert set(TEST_SPLITS) < {split for _, split in SPLITS}
