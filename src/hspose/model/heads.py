@@ -56,8 +56,7 @@ class PointMLP(nn.Module):
         self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths)
 
     def forward(self, x: Tensor | Sequence[Part]) -> Tensor:
-        x = batch_norm_relu(self.norms[0], self.linears[0](x))
-        for linear, norm in zip(self.linears[1:], self.norms[1:]):
+        for linear, norm in zip(self.linears, self.norms):
             x = batch_norm_relu(norm, linear(x))
         return x
 
