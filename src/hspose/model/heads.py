@@ -12,14 +12,10 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
+from hspose.layers.norm import batch_norm_relu
 from hspose.layers.split_linear import Part, SplitLinear
 
 __all__ = ["PooledRegressionHead", "ReconstructionHead", "BoxFaceHead", "PointMLP"]
-
-
-def _bn_relu(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
-    # In place: BatchNorm's backward reads its input, never its output, so the ReLU may overwrite it.
-    return bn(x.reshape(-1, x.shape[-1])).relu_().view_as(x)
 
 
 class PooledRegressionHead(nn.Module):
@@ -34,7 +30,6 @@ class PooledRegressionHead(nn.Module):
         super().__init__()
         h1, h2, h3 = hidden
         self.conv1 = SplitLinear(in_parts, h1)
-        self.in_channels = self.conv1.in_features
         self.conv2 = nn.Linear(h1, h2)
         self.conv3 = nn.Linear(h2, h3)
         self.conv4 = nn.Linear(h3, out_channels)
@@ -45,8 +40,8 @@ class PooledRegressionHead(nn.Module):
 
     def forward(self, features: Tensor | Sequence[Part]) -> Tensor:
         """(B, N, in), or its parts (see SplitLinear) → (B, out)."""
-        x = _bn_relu(self.bn2, self.conv2(_bn_relu(self.bn1, self.conv1(features)))).amax(dim=1)
-        x = self.bn3(self.conv3(x)).relu()
+        x = batch_norm_relu(self.bn2, self.conv2(batch_norm_relu(self.bn1, self.conv1(features)))).amax(dim=1)
+        x = batch_norm_relu(self.bn3, self.conv3(x))
         return self.conv4(self.dropout(x))
 
 
@@ -61,9 +56,8 @@ class PointMLP(nn.Module):
         self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths)
 
     def forward(self, x: Tensor | Sequence[Part]) -> Tensor:
-        x = _bn_relu(self.norms[0], self.linears[0](x))
-        for linear, norm in zip(self.linears[1:], self.norms[1:]):
-            x = _bn_relu(norm, linear(x))
+        for linear, norm in zip(self.linears, self.norms):
+            x = batch_norm_relu(norm, linear(x))
         return x
 
 
@@ -89,8 +83,6 @@ class BoxFaceHead(nn.Module):
     def __init__(self, global_channels: int = 512, point_channels: int = 256,
                  hidden: tuple[int, int, int] = (512, 256, 128)):
         super().__init__()
-        self.global_channels = global_channels
-        self.point_channels = point_channels
         self.mlp = PointMLP((global_channels, point_channels, 3), hidden)
         self.out = nn.Linear(hidden[-1], 30)
 
