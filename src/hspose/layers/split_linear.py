@@ -61,15 +61,22 @@ class SplitLinear(nn.Module):
     def extra_repr(self) -> str:
         return f"in_parts={self.in_parts}, out_features={self.out_features}, bias={self.bias is not None}"
 
-    def forward(self, parts: Tensor | Sequence[Part]) -> Tensor:
-        """parts in the order of ``in_parts`` → (B, N, out); a single tensor is the concatenation itself."""
+    def forward(self, parts: Tensor | Sequence[Part], weight: Tensor | None = None,
+                bias: Tensor | None = None) -> Tensor:
+        """parts in the order of ``in_parts`` → (B, N, out); a single tensor is the concatenation itself.
+
+        ``weight`` and ``bias`` replace the layer's own for this call (a BatchNorm folded into
+        them, :func:`hspose.layers.norm.linear_batch_norm_relu`).
+        """
+        weight = self.weight if weight is None else weight
+        bias = self.bias if bias is None else bias
         if isinstance(parts, Tensor):
-            return F.linear(parts, self.weight, self.bias)
+            return F.linear(parts, weight, bias)
         if len(parts) != len(self.in_parts):
             raise ValueError(f"SplitLinear expects {len(self.in_parts)} parts, got {len(parts)}")
         # One split of the weight: its backward assembles the weight gradient once, where a slice
         # per part would zero-fill and copy a full-size gradient for each.
-        part_weights = self.weight.split(self.in_parts, dim=1)
+        part_weights = weight.split(self.in_parts, dim=1)
         # Group the parts by resolution: per point, per object, and one group per upsampling index
         # (parts copied through the same index are multiplied together before one gather).
         groups: dict[object, tuple[list[Tensor], list[Tensor], Tensor | None]] = {}
@@ -82,7 +89,7 @@ class SplitLinear(nn.Module):
             entry[0].append(features)
             entry[1].append(part_weights[p])
         out = None
-        per_object = self.bias
+        per_object = bias
         coarse = []
         for key, (features, weights, index) in groups.items():
             x = features[0] if len(features) == 1 else torch.cat(features, dim=-1)

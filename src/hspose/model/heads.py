@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
-from hspose.layers.norm import batch_norm_relu
+from hspose.layers.norm import linear_batch_norm_relu
 from hspose.layers.split_linear import Part, SplitLinear
 
 __all__ = ["PooledRegressionHead", "ReconstructionHead", "BoxFaceHead", "PointMLP"]
@@ -40,8 +40,9 @@ class PooledRegressionHead(nn.Module):
 
     def forward(self, features: Tensor | Sequence[Part]) -> Tensor:
         """(B, N, in), or its parts (see SplitLinear) → (B, out)."""
-        x = batch_norm_relu(self.bn2, self.conv2(batch_norm_relu(self.bn1, self.conv1(features)))).amax(dim=1)
-        x = batch_norm_relu(self.bn3, self.conv3(x))
+        x = linear_batch_norm_relu(self.conv1, self.bn1, features)
+        x = linear_batch_norm_relu(self.conv2, self.bn2, x).amax(dim=1)
+        x = linear_batch_norm_relu(self.conv3, self.bn3, x)
         return self.conv4(self.dropout(x))
 
 
@@ -57,7 +58,7 @@ class PointMLP(nn.Module):
 
     def forward(self, x: Tensor | Sequence[Part]) -> Tensor:
         for linear, norm in zip(self.linears, self.norms):
-            x = batch_norm_relu(norm, linear(x))
+            x = linear_batch_norm_relu(linear, norm, x)
         return x
 
 
