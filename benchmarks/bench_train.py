@@ -16,9 +16,12 @@ norm). With feature-space neighbours (D0, E0) they differ through near-tied neig
 official float32 top-k and hspose's float64 ranking order differently; with position neighbours
 only (A0) the gradients agree to a few 1e-3 in float32, and tests/model/test_gradients.py checks
 hspose's gradients against a plain computation in float64. Timings are the median of interleaved
-rounds; peak memory is measured per step in a fresh process (the resident high-water mark above
-the memory before the step; on a GPU, ``max_memory_allocated``). GFLOP/s counts the matrix products of each step
-(``torch.utils.flop_counter``), printed beside a large ``torch.mm`` at the same thread count.
+rounds, each implementation in its own process as its users run it (hspose with the heap retention
+of its entry points, ``hspose.allocator``; the official step with the C library's defaults; hspose
+with the defaults as a third column); peak memory is measured per step in a fresh process (the
+resident high-water mark above the memory before the step; on a GPU, ``max_memory_allocated``).
+GFLOP/s counts the matrix products of each step (``torch.utils.flop_counter``), printed beside a
+large ``torch.mm`` at the same thread count.
 With ``--data`` (a prepared synthetic root) it also times the DataLoader (2 workers).
 """
 
@@ -40,12 +43,15 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from official_style import official_train_forward  # noqa: E402
 from speed_common import (  # noqa: E402
+    Worker,
+    apply_allocator,
     count_flops,
     cuda_peak_mb,
     gemm_peak_gflops,
-    interleaved_medians,
+    interleaved_worker_medians,
     probe_peak_mb,
     rss_probe,
+    serve,
 )
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
@@ -119,16 +125,22 @@ def compare_steps(model: HSPose, steps: dict) -> tuple[float, float]:
 
 
 def build(preset: str, batch: int, num_points: int, device: torch.device):
+    torch.manual_seed(0)  # the same weights in every process
     model = HSPose(HSPoseConfig.preset(preset)).to(device).train()
     return model, HSPoseCriterion(), _to(synthetic_batch(batch, num_points), device)
 
 
-def probe_memory(args) -> None:
-    """Child process: the peak memory of one step of ``args.impl`` (printed on the last line)."""
+def _child_step(args):
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    apply_allocator(args.allocator)
     model, criterion, batch = build(args.presets[0], args.batch, args.points, device)
-    step = make_step(args.impl, model, criterion, batch, getattr(torch, args.dtype))
+    return make_step(args.impl, model, criterion, batch, getattr(torch, args.dtype)), device
+
+
+def probe_memory(args) -> None:
+    """Child process: the peak memory of one step of ``args.impl`` (printed on the last line)."""
+    step, device = _child_step(args)
     print(cuda_peak_mb(step, device) if device.type == "cuda" else rss_probe(step))
 
 
@@ -147,9 +159,13 @@ def main(argv=None):
     parser.add_argument("--json", help="also write the results here")
     parser.add_argument("--probe-memory", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--impl", default="hspose", choices=IMPLEMENTATIONS, help=argparse.SUPPRESS)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--allocator", default="default", choices=["default", "retain"], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.probe_memory:
         return probe_memory(args)
+    if args.worker:
+        return serve(*_child_step(args))
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     dtype = getattr(torch, args.dtype)
@@ -157,7 +173,8 @@ def main(argv=None):
     print(f"torch {torch.__version__}, device {device}, {args.dtype}, {args.threads} threads, batch {args.batch}, "
           f"{args.points} points, median of {args.rounds} interleaved rounds")
     print(f"GEMM peak (4096² float32 torch.mm): {peak:.0f} GFLOP/s")
-    print(f"{'preset':6} {'official s':>10} {'hspose s':>8} {'speed-up':>8} {'steps/s':>7} "
+    print("each implementation in its own process; '(default malloc)': hspose without its heap retention")
+    print(f"{'preset':6} {'official s':>10} {'hspose s':>8} {'speed-up':>8} {'(default malloc)':>8} {'steps/s':>7} "
           f"{'official MB':>11} {'hspose MB':>9} {'mem ratio':>9} {'official GFLOP/s':>16} {'hspose GFLOP/s':>14} "
           f"{'Δloss':>8} {'Δgrad':>8}")
     rows = []
@@ -166,21 +183,29 @@ def main(argv=None):
         steps = {impl: make_step(impl, model, criterion, batch, dtype) for impl in IMPLEMENTATIONS}
         loss_diff, grad_diff = compare_steps(model, steps)
         flops = {impl: count_flops(step) for impl, step in steps.items()}
-        times = interleaved_medians(steps, args.rounds, device)
+        common = ["--presets", preset, "--batch", str(args.batch), "--points", str(args.points),
+                  "--threads", str(args.threads), "--device", args.device, "--dtype", args.dtype]
+        # Each as its users run it: hspose with its entry points' heap retention (hspose.allocator),
+        # the official step with the C library's defaults; hspose with the defaults as a third column.
+        variants = {"official": [*common, "--impl", "official", "--allocator", "default"],
+                    "hspose": [*common, "--impl", "hspose", "--allocator", "retain"],
+                    "hspose_default_malloc": [*common, "--impl", "hspose", "--allocator", "default"]}
+        times = interleaved_worker_medians({name: Worker(__file__, v) for name, v in variants.items()}, args.rounds)
         mem = {}
         if not args.no_memory:
-            common = ["--presets", preset, "--batch", str(args.batch), "--points", str(args.points),
-                      "--threads", str(args.threads), "--device", args.device, "--dtype", args.dtype]
-            mem = {impl: probe_peak_mb(__file__, [*common, "--impl", impl]) for impl in IMPLEMENTATIONS}
+            mem = {impl: probe_peak_mb(__file__, variants[impl]) for impl in IMPLEMENTATIONS}
         t_off, t_ours = times["official"], times["hspose"]
         row = dict(preset=preset, batch=args.batch, device=str(device), dtype=args.dtype, threads=args.threads,
                    official_s=t_off, hspose_s=t_ours, speedup=t_off / t_ours, hspose_steps_per_s=1 / t_ours,
                    official_peak_mb=mem.get("official"), hspose_peak_mb=mem.get("hspose"),
                    official_gflops=flops["official"] / t_off / 1e9, hspose_gflops=flops["hspose"] / t_ours / 1e9,
-                   gemm_peak_gflops=peak, loss_rel_diff=loss_diff, grad_rel_diff=grad_diff)
+                   gemm_peak_gflops=peak, loss_rel_diff=loss_diff, grad_rel_diff=grad_diff,
+                   hspose_default_malloc_s=times["hspose_default_malloc"],
+                   speedup_default_malloc=t_off / times["hspose_default_malloc"])
         rows.append(row)
         mem_ratio = row["hspose_peak_mb"] / row["official_peak_mb"] if mem else float("nan")
-        print(f"{preset:6} {t_off:10.2f} {t_ours:8.2f} {t_off / t_ours:7.2f}x {1 / t_ours:7.2f} "
+        print(f"{preset:6} {t_off:10.2f} {t_ours:8.2f} {t_off / t_ours:7.2f}x {row['speedup_default_malloc']:7.2f}x "
+              f"{1 / t_ours:7.2f} "
               f"{mem.get('official', float('nan')):11.0f} {mem.get('hspose', float('nan')):9.0f} {mem_ratio:9.2f} "
               f"{row['official_gflops']:16.1f} {row['hspose_gflops']:14.1f} {loss_diff:8.1e} {grad_diff:8.1e}",
               flush=True)

@@ -1,7 +1,13 @@
 """Shared timing, peak-memory, FLOP and GEMM-peak helpers of bench_train.py and bench_inference.py.
 
-Timings are the median of interleaved rounds (A, B, A, B, …) in one process, synchronised on a
-GPU; only ratios from one run mean anything on a shared machine. Peak memory on the CPU is the
+Each implementation is timed in its own interpreter (:class:`Worker`), set up as its own users run
+it: the official code with the C library's allocator defaults, hspose with the heap retention its
+entry points apply (hspose.allocator), and hspose once more with the defaults, for comparison. The
+parent steps the workers in turn (A, B, C, A, B, C, …), so only one computes at a time and each
+sees the same machine load.
+
+Timings are the median of interleaved rounds, synchronised on a GPU; only ratios from one run mean
+anything on a shared machine. Peak memory on the CPU is the
 resident-set high-water mark of a fresh subprocess above its resident memory before the measured
 call; on a GPU it is ``torch.cuda.max_memory_allocated`` above the allocation before it.
 """
@@ -17,30 +23,15 @@ from collections.abc import Callable
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-__all__ = ["synchronize", "interleaved_medians", "count_flops", "gemm_peak_gflops", "probe_peak_mb",
-           "rss_probe", "cuda_peak_mb"]
+__all__ = ["synchronize", "count_flops", "gemm_peak_gflops", "probe_peak_mb",
+           "rss_probe", "cuda_peak_mb", "Worker", "serve", "interleaved_worker_medians", "apply_allocator"]
+
+_REPLY = "@@"  # prefix of the worker protocol's lines (anything else a worker prints is passed through)
 
 
 def synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def interleaved_medians(runners: dict[str, Callable[[], object]], rounds: int,
-                        device: torch.device) -> dict[str, float]:
-    """Median seconds per runner over ``rounds`` interleaved rounds (after one warm-up each)."""
-    for fn in runners.values():
-        fn()
-    synchronize(device)
-    times: dict[str, list[float]] = {name: [] for name in runners}
-    for _ in range(rounds):
-        for name, fn in runners.items():
-            synchronize(device)
-            start = time.perf_counter()
-            fn()
-            synchronize(device)
-            times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def count_flops(fn: Callable[[], object]) -> int:
@@ -99,3 +90,66 @@ def probe_peak_mb(script: str, args: list[str]) -> float:
     if out.returncode != 0:
         raise RuntimeError(f"memory probe failed: {out.stderr[-2000:]}")
     return float(out.stdout.strip().splitlines()[-1])
+
+
+def apply_allocator(name: str) -> None:
+    """In a worker: ``retain`` applies hspose.allocator's heap retention, ``default`` leaves glibc's."""
+    if name == "retain":
+        from hspose.allocator import retain_freed_memory
+
+        if not retain_freed_memory():
+            raise SystemExit("hspose.allocator.retain_freed_memory() did not take effect here")
+
+
+def serve(fn: Callable[[], object], device: torch.device) -> None:
+    """Worker side: warm up once, then time one ``fn()`` per ``run`` line read from stdin."""
+    fn()
+    synchronize(device)
+    print(_REPLY, "ready", flush=True)
+    for line in sys.stdin:
+        if line.strip() != "run":
+            break
+        synchronize(device)
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        print(_REPLY, time.perf_counter() - start, flush=True)
+
+
+class Worker:
+    """One implementation in a fresh interpreter (``script --worker …``), timed on request."""
+
+    def __init__(self, script: str, args: list[str]):
+        self.process = subprocess.Popen([sys.executable, script, "--worker", *args], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, text=True)
+        self._reply()
+
+    def _reply(self) -> str:
+        for line in self.process.stdout:
+            if line.startswith(_REPLY):
+                return line[len(_REPLY):].strip()
+            print(line, end="")
+        raise RuntimeError(f"benchmark worker exited with {self.process.wait()}")
+
+    def time_call(self) -> float:
+        self.process.stdin.write("run\n")
+        self.process.stdin.flush()
+        return float(self._reply())
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.stdin.close()
+            self.process.wait()
+
+
+def interleaved_worker_medians(workers: dict[str, Worker], rounds: int) -> dict[str, float]:
+    """Median seconds per worker over ``rounds`` interleaved rounds (each worker warmed up at start)."""
+    times: dict[str, list[float]] = {name: [] for name in workers}
+    try:
+        for _ in range(rounds):
+            for name, worker in workers.items():
+                times[name].append(worker.time_call())
+    finally:
+        for worker in workers.values():
+            worker.close()
+    return {name: statistics.median(values) for name, values in times.items()}

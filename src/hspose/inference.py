@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from hspose.allocator import retain_freed_memory
 from hspose.categories import CATEGORY_NAMES, category_ids
 from hspose.data.camera import CAMERA25, REAL275, Intrinsics
 from hspose.data.preprocess import NUM_POINTS, frame_object_points
@@ -255,6 +256,7 @@ class PoseEstimator:
             raise ValueError(f"min_points must be >= 1, got {min_points}")
         if not np.isfinite(max_depth) or max_depth <= 0:
             raise ValueError(f"max_depth must be a positive number of metres, got {max_depth}")
+        retain_freed_memory()  # big per-frame temporaries reuse mapped pages (hspose.allocator)
         self.max_depth = float(max_depth)
         self.backend = backend
         self.num_points = int(num_points)

@@ -49,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0
+    from hspose.allocator import retain_freed_memory
+
+    retain_freed_memory()
     from hspose.extras import MissingExtra
 
     try:

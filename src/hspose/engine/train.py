@@ -30,6 +30,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
+from hspose.allocator import retain_freed_memory
 from hspose.categories import symmetry_flags
 from hspose.checkpoint import load_checkpoint, save_checkpoint
 from hspose.config import ExperimentConfig, config_to_dict, model_config, save_config
@@ -533,6 +534,7 @@ def train(config: ExperimentConfig, resume: str | Path | bool | None = None, for
     A non-empty ``train.out_dir`` is refused unless ``resume`` (continue it) or ``force`` (move it
     aside to ``<out_dir>.previous-<time>``); the data root is checked before anything is written.
     """
+    retain_freed_memory()
     started_here = False
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
         backend = "nccl" if torch.cuda.is_available() and config.train.device != "cpu" else "gloo"
