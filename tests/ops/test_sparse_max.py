@@ -237,3 +237,43 @@ def test_add_upsampled_equals_the_indexed_sum_in_value_and_gradient():
     assert torch.autograd.gradcheck(lambda c, f: add_upsampled_(f * 1.0, c, nearest), (coarse, fine))
     with pytest.raises(IndexError, match=r"upsampling indices must lie in \[0, 6\)"):
         add_upsampled_(fine.detach().clone(), coarse.detach(), nearest + 1)
+
+
+@pytest.mark.parametrize("terms", [0, 1, 2, 3])
+@pytest.mark.parametrize("per_object_dim", [None, 1, 2])
+@pytest.mark.parametrize("relu", [False, True])
+def test_add_parts_equals_the_separate_sums(terms, per_object_dim, relu):
+    from hspose.ops.graph import add_parts_
+
+    g = torch.Generator().manual_seed(8)
+    out = torch.randn(2, 13, 6, generator=g)
+    upsampled = [(torch.randn(2, m, 6, generator=g), torch.randint(0, m, (2, 13), generator=g))
+                 for m in (5, 3, 4)[:terms]]
+    per_object = None if per_object_dim is None else torch.randn(*((2, 6) if per_object_dim == 2 else (6,)),
+                                                                  generator=g)
+    ref = out.clone()
+    for features, nearest in upsampled:
+        ref = ref + features[torch.arange(2).unsqueeze(1), nearest]
+    if per_object is not None:
+        ref = ref + (per_object.unsqueeze(1) if per_object_dim == 2 else per_object)
+    ref = ref.relu() if relu else ref
+    with torch.no_grad():
+        ours = add_parts_(out.clone(), upsampled, per_object, relu)
+    assert torch.equal(ours, ref)  # the same additions in the same order
+
+
+def test_add_parts_with_gradients_matches_autograd_of_the_sums():
+    from hspose.ops.graph import add_parts_
+
+    g = torch.Generator().manual_seed(9)
+    coarse = torch.randn(2, 4, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    per_object = torch.randn(2, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    fine = torch.randn(2, 7, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    nearest = torch.randint(0, 4, (2, 7), generator=g)
+    ours = add_parts_(fine * 1.0, [(coarse, nearest)], per_object, relu=True)
+    ref = (fine + coarse[torch.arange(2).unsqueeze(1), nearest] + per_object.unsqueeze(1)).relu()
+    assert torch.equal(ours, ref)
+    grad = torch.randn_like(ref)
+    inputs = (fine, coarse, per_object)
+    for a, b in zip(torch.autograd.grad(ours, inputs, grad), torch.autograd.grad(ref, inputs, grad)):
+        assert torch.equal(a, b)

@@ -43,5 +43,7 @@ def linear_batch_norm_relu(linear: nn.Linear | SplitLinear, norm: nn.BatchNorm1d
         shift = shift + norm.bias
     weight = linear.weight * scale.unsqueeze(1)
     bias = shift if linear.bias is None else linear.bias * scale + shift
-    y = linear(x, weight, bias) if isinstance(linear, SplitLinear) else F.linear(x, weight, bias)
+    if isinstance(linear, SplitLinear):
+        return linear(x, weight, bias, relu=relu)  # the ReLU within its closing sum's pass
+    y = F.linear(x, weight, bias)
     return y.relu_() if relu else y

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hspose.ops.graph import add_upsampled_, upsample_nearest
+from hspose.ops.graph import add_parts_, upsample_nearest
 
 __all__ = ["SplitLinear", "Upsampled", "Part"]
 
@@ -62,16 +62,18 @@ class SplitLinear(nn.Module):
         return f"in_parts={self.in_parts}, out_features={self.out_features}, bias={self.bias is not None}"
 
     def forward(self, parts: Tensor | Sequence[Part], weight: Tensor | None = None,
-                bias: Tensor | None = None) -> Tensor:
+                bias: Tensor | None = None, relu: bool = False) -> Tensor:
         """parts in the order of ``in_parts`` → (B, N, out); a single tensor is the concatenation itself.
 
         ``weight`` and ``bias`` replace the layer's own for this call (a BatchNorm folded into
-        them, :func:`hspose.layers.norm.linear_batch_norm_relu`).
+        them, :func:`hspose.layers.norm.linear_batch_norm_relu`); ``relu`` applies a ReLU to the
+        result, within the closing sum's pass.
         """
         weight = self.weight if weight is None else weight
         bias = self.bias if bias is None else bias
         if isinstance(parts, Tensor):
-            return F.linear(parts, weight, bias)
+            out = F.linear(parts, weight, bias)
+            return out.relu_() if relu else out
         if len(parts) != len(self.in_parts):
             raise ValueError(f"SplitLinear expects {len(self.in_parts)} parts, got {len(parts)}")
         # One split of the weight: its backward assembles the weight gradient once, where a slice
@@ -102,11 +104,9 @@ class SplitLinear(nn.Module):
             else:
                 coarse.append((x @ w.T, index))
         # In-place sums: ``out`` is always a fresh product or gather, which no backward reads, so
-        # the (B, N, out) result is written once per term instead of once per intermediate.
-        for product, index in coarse:
-            out = upsample_nearest(product, index) if out is None else add_upsampled_(out, product, index)
+        # the (B, N, out) result is written once (one pass for all terms without gradients).
         if out is None:
-            raise ValueError("SplitLinear needs at least one per-point or upsampled part")
-        if per_object is not None:
-            out.add_(per_object.unsqueeze(-2) if per_object.dim() == 2 else per_object)
-        return out
+            if not coarse:
+                raise ValueError("SplitLinear needs at least one per-point or upsampled part")
+            out = upsample_nearest(*coarse.pop(0))
+        return add_parts_(out, coarse, per_object, relu)

@@ -11,7 +11,7 @@ from hspose.ops.knn import knn_gather
 from hspose.ops.sparse_max import gather_max
 
 __all__ = ["cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool",
-           "upsample_nearest", "add_upsampled_"]
+           "upsample_nearest", "add_upsampled_", "add_parts_"]
 
 
 def cloud_centroid(points: Tensor) -> Tensor:
@@ -136,3 +136,36 @@ def add_upsampled_(out: Tensor, features: Tensor, nearest: Tensor) -> Tensor:
         return out.add_(upsample_nearest(features, nearest))
     flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
     return _AddUpsampled.apply(out, features.reshape(b * m, c).contiguous(), flat)
+
+
+def add_parts_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: Tensor | None = None,
+               relu: bool = False) -> Tensor:
+    """``out += Σ upsample_nearest(features, nearest) + per_object``, then ReLU when ``relu``; in place.
+
+    out (B, N, C); upsampled: (features (B, M, C), nearest (B, N)) pairs; per_object (C,) or (B, C).
+    Without gradients on CPU the whole sum is one native pass over ``out`` (a row is finished
+    while it is in cache); otherwise the terms are added one by one (:func:`add_upsampled_`).
+    """
+    b, n, c = out.shape
+    needs_grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in [out, *(f for f, _ in upsampled), *([per_object] if per_object is not None else [])])
+    tensors = [out, *(f for f, _ in upsampled), per_object]
+    if (needs_grad or len(upsampled) > 2 or torch.compiler.is_exporting() or not out.is_contiguous()
+            or not native.supports(*tensors)):
+        for features, nearest in upsampled:
+            out = add_upsampled_(out, features, nearest)
+        if per_object is not None:
+            out.add_(per_object.unsqueeze(-2) if per_object.dim() == 2 else per_object)
+        return out.relu_() if relu else out
+    flat_terms = []
+    for features, nearest in upsampled:
+        m = features.shape[1]
+        if features.shape[0] != b or features.shape[2] != c or nearest.shape != (b, n):
+            raise ValueError(f"upsampled term of shape {tuple(features.shape)}, {tuple(nearest.shape)} "
+                             f"does not fit out {tuple(out.shape)}")
+        native.check_index(nearest, m, "upsampling indices")
+        flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
+        flat_terms.append((features.reshape(b * m, c).contiguous(), flat))
+    per_object = None if per_object is None else per_object.contiguous()
+    native.add_rows_(out.view(b * n, c), flat_terms, per_object, n, relu)
+    return out

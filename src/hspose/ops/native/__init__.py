@@ -30,7 +30,8 @@ import torch
 from torch import Tensor
 
 __all__ = ["available", "supports", "response_forward", "response_backward", "gather_max_forward",
-           "gather_max_backward", "gather_add_", "knn_select", "check_index", "knn_select_points", "cache_dir"]
+           "gather_max_backward", "gather_add_", "add_rows_", "knn_select", "knn_select_points", "check_index",
+           "cache_dir"]
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("sparse_max.c", "knn.c"))
 ABI = 1  # hspose_native_abi() of the current source
@@ -51,6 +52,7 @@ _SIGNATURES = {
     "gather_max_forward": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
     "gather_max_backward": [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
     "gather_add": [_i64, _i64, _i64, _ptr, _ptr, _ptr],
+    "add_rows": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _i64, _i64],
 }
 _SINGLE = {"knn_select_f64": [_i64, _i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
            "knn_select_points_f64": [_i64] * 7 + [_ptr] * 5}
@@ -254,6 +256,20 @@ def gather_add_(out: Tensor, source: Tensor, index: Tensor) -> Tensor:
     """out (R, C) += source[index] (index (R,) int64 into the rows of source (M, C)), in place."""
     rows, c = out.shape
     _parallel(_fn("gather_add", out.dtype), rows, rows * c, c, _p(out), _p(source), _p(index))
+    return out
+
+
+def add_rows_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: Tensor | None,
+              rows_per_object: int, relu: bool) -> Tensor:
+    """out (R, C) += Σ source[index] (≤ 2 terms) + per_object ((C,) or (R / rows_per_object, C)),
+    then ReLU when ``relu``; in place, one pass."""
+    rows, c = out.shape
+    if len(upsampled) > 2:
+        raise ValueError("add_rows_ takes at most two upsampled terms")
+    (first, first_index), (second, second_index) = [*upsampled, (None, None), (None, None)][:2]
+    stride = 0 if per_object is None or per_object.dim() == 1 else c
+    _parallel(_fn("add_rows", out.dtype), rows, rows * c, c, rows_per_object, _p(out), _p(first), _p(first_index),
+              _p(second), _p(second_index), _p(per_object), stride, int(relu))
     return out
 
 

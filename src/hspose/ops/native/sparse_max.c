@@ -184,3 +184,35 @@ int gather_add_##S(int64_t r0, int64_t r1, int64_t ch, T *out, const T *source, 
 }
 DEFINE_GATHER_ADD(float, f32)
 DEFINE_GATHER_ADD(double, f64)
+
+/* A SplitLinear's closing sums for rows [r0, r1) of its (B*N, C) product, in one pass:
+ * out += first[first_index] (+ second[second_index]) (+ the row's per-object vector); then, with
+ * relu, out = max(out, 0). Each row is finished while it sits in L1, and the terms are added in
+ * the order the separate PyTorch operations would add them. `per_object_stride` is 0 for a bias
+ * shared by all rows, else C (one row per object of `rows_per_object` rows). */
+#define DEFINE_ADD_ROWS(T, S)                                                                       \
+int add_rows_##S(int64_t r0, int64_t r1, int64_t ch, int64_t rows_per_object, T *out,              \
+                 const T *first, const int64_t *first_index, const T *second,                       \
+                 const int64_t *second_index, const T *per_object, int64_t per_object_stride,       \
+                 int64_t relu) {                                                                    \
+    for (int64_t r = r0; r < r1; ++r) {                                                             \
+        T *o = out + r * ch;                                                                        \
+        if (first) {                                                                                \
+            const T *a = first + first_index[r] * ch;                                               \
+            for (int64_t c = 0; c < ch; ++c) o[c] += a[c];                                          \
+        }                                                                                           \
+        if (second) {                                                                               \
+            const T *b = second + second_index[r] * ch;                                             \
+            for (int64_t c = 0; c < ch; ++c) o[c] += b[c];                                          \
+        }                                                                                           \
+        if (per_object) {                                                                           \
+            const T *p = per_object + (r / rows_per_object) * per_object_stride;                    \
+            for (int64_t c = 0; c < ch; ++c) o[c] += p[c];                                          \
+        }                                                                                           \
+        if (relu)                                                                                   \
+            for (int64_t c = 0; c < ch; ++c) o[c] = o[c] < 0 ? (T)0 : o[c];                         \
+    }                                                                                               \
+    return 0;                                                                                       \
+}
+DEFINE_ADD_ROWS(float, f32)
+DEFINE_ADD_ROWS(double, f64)
