@@ -8,18 +8,21 @@
  * Conventions shared with the PyTorch path (hspose/ops/sparse_max.py):
  *   - the winner is the first maximal neighbour (strictly greater replaces), as max(dim)[0];
  *   - a NaN wins and stays, so NaN propagates like amax;
- *   - pre = d0*k0 + d1*k1 + d2*k2 is one fixed sequence of two fused multiply-adds, written out
- *     with fma() and built with -ffp-contract=off, so the backward recomputes exactly the forward's
- *     value (its sign decides the relu gradient);
+ *   - pre = (d0*k0 + d1*k1) + d2*k2, products and sums in that order and never fused
+ *     (-ffp-contract=off), in the vector and the scalar code alike, so the backward recomputes
+ *     exactly the forward's value (its sign decides the relu gradient);
  *   - forwards split rows across threads, backwards split columns: every output and every gradient
  *     element is accumulated by one thread in row order, so results do not depend on the thread
  *     count.
  * Indices are int64 rows of the flattened (B*M, C) source; the caller checks their range. The
  * support features may be a column slice of a wider matrix: `ss` is their row stride (elements);
  * every other array is contiguous.
- * Loop order: rows outer, then blocks of columns, then neighbours. Tiling rows so that a block of
- * support rows stays in L2 was measured slower here (CPU time, interleaved: forward 108 vs 125 ms,
- * backward 214 vs 373 ms with column blocks); the hardware prefetchers prefer the plain order.
+ * Forward loop order: rows outer; then one vector of W columns at a time with the neighbours
+ * innermost, so the running max, the winner and the three kernel rows stay in registers (GCC
+ * vector extensions: AVX-512, AVX2 or NEON, whatever -march=native offers); columns past the last
+ * whole vector take the scalar loops. Tiling rows so that a block of support rows stays in L2 was
+ * measured slower here (CPU time, interleaved: forward 108 vs 125 ms, backward 214 vs 373 ms with
+ * column blocks); the hardware prefetchers prefer the plain order.
  */
 #include <math.h>
 #include <stdint.h>
@@ -27,20 +30,66 @@
 
 #define BLOCK 256 /* output columns per pass: the running max, winners and kernel slice stay in L1 */
 
-#define DEFINE_KERNELS(T, S, FMA)                                                                   \
+#include <string.h>
+
+#define VECTOR_BYTES 64
+
+#define DEFINE_KERNELS(T, S, IT)                                                                    \
+typedef T vec_##S __attribute__((vector_size(VECTOR_BYTES)));                                       \
+typedef IT ivec_##S __attribute__((vector_size(VECTOR_BYTES)));                                     \
+enum { W_##S = VECTOR_BYTES / sizeof(T) };                                                          \
+                                                                                                    \
 static inline T pre_##S(const T *d, const T *kernel, int64_t sc, int64_t c) {                      \
-    return FMA(d[0], kernel[c], FMA(d[1], kernel[sc + c], d[2] * kernel[2 * sc + c]));              \
+    return d[0] * kernel[c] + d[1] * kernel[sc + c] + d[2] * kernel[2 * sc + c];                    \
+}                                                                                                   \
+                                                                                                    \
+static inline vec_##S load_##S(const T *p) {                                                        \
+    vec_##S v;                                                                                      \
+    memcpy(&v, p, sizeof v);                                                                        \
+    return v;                                                                                       \
+}                                                                                                   \
+                                                                                                    \
+/* Columns [c0, c0 + W) of one row: max over the k neighbours (and the first maximal one). */       \
+static inline void response_vector_##S(int64_t k, int64_t sc, int64_t c0, const T *d,               \
+                                       const T *kernel, const int64_t *nb, const T *support,         \
+                                       int64_t ss, T *o, uint8_t *w) {                               \
+    const vec_##S k0 = load_##S(kernel + c0), k1 = load_##S(kernel + sc + c0),                      \
+                  k2 = load_##S(kernel + 2 * sc + c0), zero = {0};                                  \
+    vec_##S best = zero;                                                                            \
+    ivec_##S arg = {0};                                                                             \
+    for (int64_t j = 0; j < k; ++j) {                                                               \
+        const T *dj = d + 3 * j;                                                                    \
+        vec_##S v = dj[0] * k0 + dj[1] * k1 + dj[2] * k2;                                           \
+        if (support) {                                                                              \
+            const ivec_##S negative = v < zero; /* relu that keeps NaN, as the scalar code */       \
+            v = (vec_##S)((ivec_##S)v & ~negative) * load_##S(support + nb[j] * ss + c0);           \
+        }                                                                                           \
+        const ivec_##S better = j == 0 ? ~(ivec_##S){0} : ((v > best) | (v != v));                 \
+        best = (vec_##S)(((ivec_##S)v & better) | ((ivec_##S)best & ~better));                      \
+        arg = ((IT)j & better) | (arg & ~better);                                                   \
+    }                                                                                               \
+    if (!support) {                                                                                 \
+        const ivec_##S negative = best < zero;                                                      \
+        best = (vec_##S)((ivec_##S)best & ~negative);                                               \
+    }                                                                                               \
+    memcpy(o + c0, &best, sizeof best);                                                             \
+    if (w)                                                                                          \
+        for (int c = 0; c < W_##S; ++c) w[c0 + c] = (uint8_t)arg[c];                               \
 }                                                                                                   \
                                                                                                     \
 int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T *dirs,              \
                          const T *kernel, const int64_t *idx, const T *support, int64_t ss, T *out, \
                          uint8_t *winner) {                                                         \
     int32_t win[BLOCK];                                                                             \
+    const int64_t whole = sc / W_##S * W_##S;                                                       \
     for (int64_t r = r0; r < r1; ++r) {                                                             \
         const T *d = dirs + r * k * 3;                                                              \
         const int64_t *nb = idx + r * k;                                                            \
         T *o = out + r * sc;                                                                        \
-        for (int64_t c0 = 0; c0 < sc; c0 += BLOCK) {                                                \
+        for (int64_t c0 = 0; c0 < whole; c0 += W_##S)                                               \
+            response_vector_##S(k, sc, c0, d, kernel, nb, support, ss, o,                           \
+                                winner ? winner + r * sc : NULL);                                   \
+        for (int64_t c0 = whole; c0 < sc; c0 += BLOCK) {                                            \
             const int64_t n = sc - c0 < BLOCK ? sc - c0 : BLOCK;                                    \
             T *oc = o + c0;                                                                         \
             const T *kc = kernel + c0;                                                              \
@@ -80,7 +129,7 @@ int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T 
         }                                                                                           \
         /* surface layer: relu is monotone, so the max of relu is relu of the max */                \
         if (!support)                                                                               \
-            for (int64_t c = 0; c < sc; ++c) o[c] = o[c] < 0 ? (T)0 : o[c];                         \
+            for (int64_t c = whole; c < sc; ++c) o[c] = o[c] < 0 ? (T)0 : o[c];                     \
     }                                                                                               \
     return 0;                                                                                       \
 }                                                                                                   \
@@ -166,8 +215,8 @@ int gather_max_backward_##S(int64_t c0, int64_t c1, int64_t rows, int64_t k, int
     return 0;                                                                                       \
 }
 
-DEFINE_KERNELS(float, f32, fmaf)
-DEFINE_KERNELS(double, f64, fma)
+DEFINE_KERNELS(float, f32, int32_t)
+DEFINE_KERNELS(double, f64, int64_t)
 
 /* The source version the loader checks, so a stale cached build is never used. */
 int hspose_native_abi(void) { return 1; }
