@@ -6,10 +6,10 @@ Both use the short-budget optimiser settings of configs/synthetic_demo.yaml (RAd
 gradient centralisation): with the official ones the same budgets do not suffice (measured in
 issue 13's closing note: single batch at 280 steps, 30° against 5.7° median y-axis error).
 
-Cost (2 cores): 128 points per cloud (the demo: 512) halve a step against 256 and keep three
-resolutions (128 → 32 → 8 points), so each guard takes about half a minute of CPU. The
-measured values and their thresholds are printed (``pytest -s``); issue 13's closing note lists
-them, with the mutations each guard was seen to catch.
+Cost: 128 points per cloud (the demo: 512) make a step about 0.6 of one at 256 and keep three
+resolutions (128 → 32 → 8 points). Measured on the shared 2-core machine (issue 13's closing note): about 27 s
+of CPU for the single-batch fit, 45 s in the main process plus the loader worker's image decoding
+for the tiny set. The measured values and their thresholds are printed (``pytest -s``).
 """
 
 import json
