@@ -1,10 +1,21 @@
-"""The demo's pieces: the validation split, the learning-curve plot and table, an interrupted run."""
+"""The demo's pieces: the validation split, the learning-curve plot and table, the timed training hooks."""
 
 import json
+import time
+from types import SimpleNamespace
 
 import pytest
+from engine_helpers import tiny_overrides
 
-from hspose.engine.demo import hold_out_scenes, learning_curve_table, plot_learning_curve
+from hspose.config import load_config
+from hspose.engine.demo import (
+    TimedHook,
+    hold_out_scenes,
+    learning_curve_table,
+    plot_learning_curve,
+    training_time_parts,
+)
+from hspose.engine.train import Trainer, latest_checkpoint
 
 
 def _records(path, steps=(0, 100, 200)):
@@ -39,3 +50,66 @@ def test_learning_curve_plot_and_table(tmp_path):
     assert "| network, step 0 | 80.0 | 90.0 | 3.00 |" in table
     assert "| network, step 200 | 20.0 | 20.0 | 1.00 |" in table
     assert "| constant predictor (training mean axes) | 15.1 | 66.9 | — |" in table
+
+
+class _Counting:
+    """A hook that counts its moments and fails on demand."""
+
+    def __init__(self, fail_after_step=False):
+        self.calls, self.fail_after_step = [], fail_after_step
+
+    def before_train(self):
+        self.calls.append("before_train")
+
+    def before_step(self):
+        self.calls.append("before_step")
+
+    def after_step(self):
+        self.calls.append(("after_step", self.trainer.step))
+        time.sleep(0.02)
+        if self.fail_after_step:
+            raise RuntimeError("hook failed")
+
+    def after_train(self):
+        self.calls.append("after_train")
+
+
+def test_timed_hook_forwards_every_moment_and_counts_its_time():
+    seconds = {}
+    inner = _Counting()
+    timed = TimedHook(inner, seconds)
+    timed.trainer = SimpleNamespace(step=7)  # what register_hooks does
+    assert inner.trainer.step == 7 and timed.trainer is inner.trainer
+    for moment in ("before_train", "before_step", "after_step", "after_train"):
+        getattr(timed, moment)()
+    assert inner.calls == ["before_train", "before_step", ("after_step", 7), "after_train"]
+    assert list(seconds) == ["_Counting"] and 0.02 <= seconds["_Counting"] < 1.0
+    failing = TimedHook(_Counting(fail_after_step=True), seconds)
+    failing.trainer = SimpleNamespace(step=1)
+    with pytest.raises(RuntimeError, match="hook failed"):
+        failing.after_step()
+    assert seconds["_Counting"] >= 0.04  # the failed call's time is counted too
+
+
+def test_training_time_parts_add_up_to_the_stage():
+    parts = training_time_parts(100.0, 4.0, {"LearningCurve": 6.0, "PreciseBatchNorm": 3.0,
+                                             "PeriodicCheckpointer": 1.5, "ProgressBar": 0.5, "MetricsLogger": 1.0})
+    assert parts["curve validation"] == 6.0 and parts["precise BN"] == 3.0 and parts["checkpoints"] == 1.5
+    assert parts["data loading (waiting for the worker)"] == 4.0
+    assert parts["logging (progress, metrics, TensorBoard)"] == 1.5
+    assert next(iter(parts)).startswith("steps") and parts[next(iter(parts))] == 84.0
+    assert sum(parts.values()) == pytest.approx(100.0)
+
+
+def test_timed_default_hooks_train_as_usual(synthetic_root, tmp_path):
+    """The demo wraps the trainer's own hooks: they still checkpoint and draw the curve."""
+    config = load_config(None, tiny_overrides(synthetic_root, tmp_path, 2, **{"eval.curve_every": 1,
+                                                                               "eval.curve_samples": 2}))
+    trainer = Trainer(config)
+    seconds = {}
+    trainer.register_hooks([TimedHook(hook, seconds) for hook in trainer.build_hooks()])
+    assert trainer.run()["step"] == 2
+    assert latest_checkpoint(tmp_path).name == "step_0000002.pt"
+    assert len((tmp_path / "learning_curve.jsonl").read_text().splitlines()) == 3  # steps 0, 1, 2
+    assert {"LearningCurve", "PeriodicCheckpointer", "PreciseBatchNorm"} <= set(seconds)
+    assert seconds["LearningCurve"] > 0 and seconds["PeriodicCheckpointer"] > 0

@@ -14,7 +14,8 @@ from pathlib import Path
 
 from hspose.config import load_config
 
-__all__ = ["run_demo", "DEMO_CONFIG", "hold_out_scenes", "plot_learning_curve", "learning_curve_table"]
+__all__ = ["run_demo", "DEMO_CONFIG", "hold_out_scenes", "plot_learning_curve", "learning_curve_table", "TimedHook",
+           "training_time_parts"]
 
 log = logging.getLogger("hspose.demo")
 DEMO_CONFIG = Path(__file__).resolve().parents[3] / "configs" / "synthetic_demo.yaml"
@@ -23,6 +24,58 @@ DEMO_CONFIG = Path(__file__).resolve().parents[3] / "configs" / "synthetic_demo.
 def _stage(name: str):
     print(f"\n=== {name} ===", flush=True)
     return time.perf_counter()
+
+
+class TimedHook:
+    """A trainer hook that runs ``hook`` and adds the seconds each of its moments took to ``seconds``
+    (under the hook's class name): where the demo's training time goes besides the step itself."""
+
+    def __init__(self, hook, seconds: dict[str, float]):
+        self.hook, self.seconds, self.name = hook, seconds, type(hook).__name__
+        seconds.setdefault(self.name, 0.0)
+
+    @property
+    def trainer(self):
+        return self.hook.trainer
+
+    @trainer.setter
+    def trainer(self, trainer) -> None:  # register_hooks sets it: the wrapped hook needs it
+        self.hook.trainer = trainer
+
+    def _timed(self, moment: str) -> None:
+        start = time.perf_counter()
+        try:
+            getattr(self.hook, moment)()
+        finally:
+            self.seconds[self.name] += time.perf_counter() - start
+
+    def before_train(self) -> None:
+        self._timed("before_train")
+
+    def before_step(self) -> None:
+        self._timed("before_step")
+
+    def after_step(self) -> None:
+        self._timed("after_step")
+
+    def after_train(self) -> None:
+        self._timed("after_train")
+
+
+# the hooks whose time the report names; the others (progress bar, logs) are summed as "logging"
+_NAMED_HOOKS = {"LearningCurve": "curve validation", "PreciseBatchNorm": "precise BN",
+                "PeriodicCheckpointer": "checkpoints"}
+
+
+def training_time_parts(total_s: float, data_s: float, hook_s: dict[str, float]) -> dict[str, float]:
+    """Split the training stage's ``total_s``: data waiting (``data_s``), the named hooks, the other
+    hooks as "logging", and the rest (set-up, augment, forward, backward, optimiser) as "steps"."""
+    parts = {"data loading (waiting for the worker)": data_s}
+    for name, seconds in hook_s.items():
+        label = _NAMED_HOOKS.get(name, "logging (progress, metrics, TensorBoard)")
+        parts[label] = parts.get(label, 0.0) + seconds
+    parts = {"steps (augment, forward, backward, optimiser; with set-up)": total_s - sum(parts.values()), **parts}
+    return parts
 
 
 def plot_training_curve(metrics_path: Path, out_path: Path) -> Path | None:
@@ -80,7 +133,10 @@ def _curve_records(path: Path) -> list[dict]:
 def plot_learning_curve(curve_path: Path, out_path: Path) -> Path | None:
     """Held-out median y/x-axis errors (°) and translation error (cm) against the step, with the
     constant predictor's axis errors as dashed lines."""
-    records = _curve_records(curve_path)
+    return _plot_curve(_curve_records(curve_path), out_path)
+
+
+def _plot_curve(records: list[dict], out_path: Path) -> Path | None:
     if not records:
         return None
     import matplotlib
@@ -114,7 +170,10 @@ def plot_learning_curve(curve_path: Path, out_path: Path) -> Path | None:
 
 def learning_curve_table(curve_path: Path) -> str | None:
     """Markdown: the first and last learning-curve records next to the constant predictor."""
-    records = _curve_records(curve_path)
+    return _curve_table(_curve_records(curve_path))
+
+
+def _curve_table(records: list[dict]) -> str | None:
     if not records:
         return None
     rows = ["| | median y axis (°) | median x axis (°) | median translation (cm) |", "|---|---:|---:|---:|"]
@@ -135,7 +194,7 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     from hspose.checkpoint import load_model
     from hspose.data.prepare import prepare
     from hspose.engine.evaluate import evaluate_model, render_overlays
-    from hspose.engine.train import latest_checkpoint, train
+    from hspose.engine.train import Trainer, latest_checkpoint
     from hspose.evaluation.report import format_table, write_report
     from hspose.synth import generate_dataset
 
@@ -144,7 +203,7 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     config = load_config(config_path or DEMO_CONFIG, [f"data.root={data_dir}", f"train.out_dir={train_dir}",
                                                       f"eval.detections={data_dir / 'segmentation_results'}",
                                                       *(overrides or [])])
-    timings = {}
+    timings, training_parts = {}, {}
 
     start = _stage(f"1/4 synthetic data: {train_frames} train + {test_frames} test frames → {data_dir}")
     # few views per layout, so that even a small test split covers every category
@@ -167,10 +226,14 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     if last is not None and last.name == f"step_{config.train.steps:07d}.pt":
         print(f"already trained: {last}")
     else:
-        result = train(config, resume=True)
+        trainer = Trainer(config, resume=True)
+        hook_seconds: dict[str, float] = {}
+        trainer.register_hooks([TimedHook(hook, hook_seconds) for hook in trainer.build_hooks()])
+        result = trainer.run()
         if result["interrupted"]:
             print(f"training interrupted at step {result['step']}; re-run the demo to continue it")
             return None
+        training_parts = training_time_parts(time.perf_counter() - start, trainer.data_time, hook_seconds)
     timings["train_s"] = time.perf_counter() - start
     checkpoint = latest_checkpoint(train_dir)
 
@@ -182,26 +245,33 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
                             results_dir=eval_dir / "results", progress=True)
     overlays = render_overlays(config, result["frames"], eval_dir / "overlays", 4, "real_test")
     timings["evaluate_s"] = time.perf_counter() - start
+    before = None
+    if untrained is not None:
+        start = time.perf_counter()
+        before = evaluate_model(untrained, config, split="real_test", detections=config.eval.detections)
+        timings["evaluate untrained_s"] = time.perf_counter() - start
 
     sections = {}
-    curve_file = train_dir / "learning_curve.jsonl"
+    curve_records = _curve_records(train_dir / "learning_curve.jsonl")
+    table = _curve_table(curve_records)
     where = "held-out training scenes (validation)" if validate else "held-out test frames, ground-truth masks"
-    learning = plot_learning_curve(curve_file, eval_dir / "learning_curve.png")
+    learning = _plot_curve(curve_records, eval_dir / "learning_curve.png")
     if learning:
         sections[f"Learning curve ({config.eval.curve_samples} fixed objects of the {where})"] = (
-            f"![learning curve]({learning.name})\n\n{learning_curve_table(curve_file)}")
+            f"![learning curve]({learning.name})\n\n{table}")
     curve = plot_training_curve(train_dir / "metrics.jsonl", eval_dir / "training_loss.png")
     if curve:
         sections["Training loss"] = f"![training loss]({curve.name})"
-    if untrained is not None:
-        before = evaluate_model(untrained, config, split="real_test", detections=config.eval.detections)
+    if before is not None:
         sections["Before training (step 0), same frames and seed"] = format_table(
             before["metrics"], before["box_metrics"], per_category=False)
     if overlays:
         sections["Qualitative results (ground truth white, prediction green)"] = "\n".join(
             f"![{p.stem}](overlays/{p.name})" for p in overlays)
-    sections["Wall time of this run (stages already done are reused)"] = "\n".join(
-        f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
+    wall = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
+    if training_parts:
+        wall += "\n\nTraining, by part:\n" + "\n".join(f"- {k}: {v:.0f} s" for k, v in training_parts.items())
+    sections["Wall time of this run (stages already done are reused)"] = wall
     sections["What this is"] = (
         f"A narrow HS-Pose ({config.model}) trained for {config.train.steps} steps of batch "
         f"{config.train.batch_size} on {train_frames} synthetic frames, evaluated on {test_frames} held-out frames "
@@ -210,7 +280,9 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     report = write_report(eval_dir, result["metrics"], result["box_metrics"], title="hspose demo (synthetic data)",
                           extra_sections=sections, speed=result["speed"])
     print(format_table(result["metrics"], result["box_metrics"], per_category=False))
-    table = learning_curve_table(curve_file)
+    print("\nwall time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
+    if training_parts:
+        print("training:  " + ", ".join(f"{k.split(' (')[0]} {v:.0f} s" for k, v in training_parts.items()))
     if table:
         print(f"\nheld-out median errors ({where}):\n{table}")
     print(f"\nreport:      {report}\ncheckpoint:  {checkpoint}\nresults:     {eval_dir / 'results'}\n"
