@@ -13,6 +13,7 @@ from hspose.engine.demo import (
     hold_out_scenes,
     learning_curve_table,
     plot_learning_curve,
+    run_demo,
     training_time_parts,
 )
 from hspose.engine.train import Trainer, latest_checkpoint
@@ -113,3 +114,25 @@ def test_timed_default_hooks_train_as_usual(synthetic_root, tmp_path):
     assert len((tmp_path / "learning_curve.jsonl").read_text().splitlines()) == 3  # steps 0, 1, 2
     assert {"LearningCurve", "PeriodicCheckpointer", "PreciseBatchNorm"} <= set(seconds)
     assert seconds["LearningCurve"] > 0 and seconds["PeriodicCheckpointer"] > 0
+
+
+def test_validate_scores_the_held_out_scenes_and_never_the_test_frames(tmp_path, monkeypatch):
+    def no_test_frames(*args, **kwargs):
+        raise AssertionError("--validate must not score the test frames")
+
+    monkeypatch.setattr("hspose.engine.evaluate.evaluate_model", no_test_frames)
+    tiny = {"model.encoder_channels": "[8, 8, 16, 16, 16]", "model.head_hidden": "[16, 8, 8]", "data.num_points": 128,
+            "data.workers": 0, "train.steps": 2, "train.batch_size": 2, "train.threads": 1,
+            "train.tensorboard": "false", "train.precise_bn_batches": 1, "eval.curve_every": 1, "eval.curve_samples": 3}
+    report = run_demo(tmp_path / "demo", train_frames=10, test_frames=2, workers=1, frames_per_scene=2,
+                      overrides=[f"{k}={v}" for k, v in tiny.items()], validate=True)
+    assert report == tmp_path / "demo" / "eval" / "validation.md"
+    held = (tmp_path / "demo" / "data" / "Real" / "validation_list.txt").read_text().split()
+    assert held and all(frame.startswith("train/") for frame in held)
+    text = report.read_text()
+    count = int(text.split("scored on the ")[1].split(" objects")[0])
+    assert count > 0
+    rows = [line for line in text.splitlines() if line.startswith("| network, step 2 |")]
+    assert len(rows) == 2  # every held-out object, and the curve's last record
+    assert "| constant predictor (training mean axes) |" in text and "Training, by part:" in text
+    assert (tmp_path / "demo" / "eval" / "learning_curve.png").is_file()

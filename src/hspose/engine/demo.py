@@ -185,16 +185,54 @@ def _curve_table(records: list[dict]) -> str | None:
     return "\n".join(rows)
 
 
+def _validation_report(trainer, eval_dir: Path, timings: dict, training_parts: dict) -> Path:
+    """``--validate``'s report: the learning curve and the trained network's median axis and
+    translation errors on every object of the held-out training scenes (ground-truth masks), next to
+    the constant predictor's. No test frame is read."""
+    from hspose.engine.hooks import LearningCurve
+    from hspose.fileio import atomic_write_text
+
+    start = time.perf_counter()
+    sampled = trainer.build_learning_curve()
+    every_object = LearningCurve(0, sampled.dataset, len(sampled.dataset), sampled.constant, seed=sampled.seed,
+                                 batch_size=sampled.batch_size)
+    every_object.trainer = trainer
+    errors = every_object.evaluate()
+    timings["validate_s"] = time.perf_counter() - start
+    records = _curve_records(trainer.out_dir / "learning_curve.jsonl")
+    eval_dir.mkdir(parents=True, exist_ok=True)
+    plot = _plot_curve(records, eval_dir / "learning_curve.png")
+    final = (f"| | median y axis (°) | median x axis (°) | median translation (cm) |\n|---|---:|---:|---:|\n"
+             f"| network, step {trainer.step} | {errors['y_deg']:.1f} | {errors['x_deg']:.1f} | "
+             f"{errors['t_cm']:.2f} |\n"
+             f"| constant predictor (training mean axes) | {errors['constant_y_deg']:.1f} | "
+             f"{errors['constant_x_deg']:.1f} | — |")
+    wall = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
+    if training_parts:
+        wall += "\n\nTraining, by part:\n" + "\n".join(f"- {k}: {v:.0f} s" for k, v in training_parts.items())
+    text = (f"# hspose demo --validate\n\nTrained without every 5th training scene; scored on the "
+            f"{len(sampled.dataset)} objects of those held-out scenes (ground-truth masks). The test frames are "
+            f"not read.\n\n## Every held-out object\n\n{final}\n\n")
+    if plot:
+        text += (f"## Learning curve ({len(sampled.items)} fixed held-out objects)\n\n![learning curve]({plot.name})"
+                 f"\n\n{_curve_table(records)}\n\n")
+    text += f"## Wall time\n\n{wall}\n"
+    report = atomic_write_text(eval_dir / "validation.md", text)
+    print(f"\nheld-out training scenes, all {len(sampled.dataset)} objects:\n{final}\n\nreport: {report}")
+    return report
+
+
 def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 400,
              test_frames: int = 60, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
              frames_per_scene: int = 5, validate: bool = False) -> Path | None:
     """Run the demo into ``out_dir``; ``validate`` trains without the held-out training scenes
-    (:func:`hold_out_scenes`) and draws the learning curve on them: the mode recipes are chosen in.
+    (:func:`hold_out_scenes`), draws the learning curve on them and scores every held-out object
+    instead of the test frames (``eval/validation.md``): the mode recipes are chosen in.
     Returns the report's path, or None when training was interrupted (SIGINT/SIGTERM)."""
     from hspose.checkpoint import load_model
     from hspose.data.prepare import prepare
     from hspose.engine.evaluate import evaluate_model, render_overlays
-    from hspose.engine.train import Trainer, latest_checkpoint
+    from hspose.engine.train import Trainer, _stop_log_file, latest_checkpoint
     from hspose.evaluation.report import format_table, write_report
     from hspose.synth import generate_dataset
 
@@ -222,7 +260,7 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
                                                           *(overrides or [])])
 
     start = _stage(f"3/4 train {config.train.steps} steps ({config.model})")
-    last = latest_checkpoint(train_dir)
+    last, trainer = latest_checkpoint(train_dir), None
     if last is not None and last.name == f"step_{config.train.steps:07d}.pt":
         print(f"already trained: {last}")
     else:
@@ -236,6 +274,11 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
         training_parts = training_time_parts(time.perf_counter() - start, trainer.data_time, hook_seconds)
     timings["train_s"] = time.perf_counter() - start
     checkpoint = latest_checkpoint(train_dir)
+    if validate:  # the test frames are not scored: the recipe is judged on the held-out training scenes only
+        if trainer is None:  # trained by an earlier run: the newest checkpoint, as the trainer resumes it
+            trainer = Trainer(config, resume=True)
+            _stop_log_file(trainer)
+        return _validation_report(trainer, eval_dir, timings, training_parts)
 
     start = _stage("4/4 evaluate on the synthetic test split with its detections")
     model = load_model(checkpoint)
@@ -254,7 +297,7 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     sections = {}
     curve_records = _curve_records(train_dir / "learning_curve.jsonl")
     table = _curve_table(curve_records)
-    where = "held-out training scenes (validation)" if validate else "held-out test frames, ground-truth masks"
+    where = "held-out test frames, ground-truth masks"
     learning = _plot_curve(curve_records, eval_dir / "learning_curve.png")
     if learning:
         sections[f"Learning curve ({config.eval.curve_samples} fixed objects of the {where})"] = (
