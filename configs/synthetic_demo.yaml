@@ -15,11 +15,19 @@
 #   50-step linear warm-up, cosine over the last 28 % as official.
 # - data.num_points 512 (paper 1028): half the cost per step; head_dropout 0 (no over-fitting at
 #   this budget); precise BN over 20 batches (the running statistics otherwise lag the weights).
-# Chosen on training samples only (the single batch above, issue 13's runs); `hspose demo
-# --validate` trains without every 5th training scene and draws the curve on those scenes: its run
-# of this recipe was stopped at step 200 for lack of CPU (held-out y 12.8° vs the constant 10.7°).
-# Measured result (README "The demo: orientation learned"): 10°5cm 27.9, 5°5cm 7.4 on the test
-# frames, ~30 min on the shared 2-core machine.
+# - train.steps 1900 (was 1500): what the budget affords since the native CPU kernels
+#   (src/hspose/ops/native; the lead measured ~0.42 s per step on a quiet machine): fresh-clone `make setup` 77 s,
+#   synth ~31 s, prepare ~40 s, evaluation ~25 s leave ~17 min for training within 20 min minus a
+#   1.5-min margin; 1900 steps x 0.42 s + curve validation, precise BN and checkpoints ~14 min
+#   (README "The demo: orientation learned" has the measured breakdown).
+# Chosen on the validation split (`hspose demo --validate`: trained without every 5th training
+# scene, scored on those scenes' 365 objects; the test frames are never scored there), both at 1900
+# steps:
+#   A  lr 1e-3, warm-up 50 (this file): held-out median y 5.2°, x 18.6° (constant predictor 12.0°,
+#      87.4°), translation 1.24 cm.
+#   B  lr 2e-3, warm-up 100: noisier curve, x axis 42.8°-95.7° over steps 500-1000 against A's
+#      34.9°-57.4° (64 fixed held-out objects); its full-length result: see the README.
+#   A kept: doubling the learning rate did not speed up the lagging x axis.
 name: synthetic_demo
 seed: 1677330429
 model:
@@ -29,7 +37,7 @@ model:
   head_dropout: 0.0
 data: {root: runs/demo/data, sources: [Real], workers: 1, num_points: 512}
 train:
-  steps: 1500
+  steps: 1900
   batch_size: 8
   out_dir: runs/demo/train
   checkpoint_every: 250

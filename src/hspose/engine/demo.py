@@ -212,7 +212,7 @@ def _validation_report(trainer, eval_dir: Path, timings: dict, training_parts: d
         wall += "\n\nTraining, by part:\n" + "\n".join(f"- {k}: {v:.0f} s" for k, v in training_parts.items())
     text = (f"# hspose demo --validate\n\nTrained without every 5th training scene; scored on the "
             f"{len(sampled.dataset)} objects of those held-out scenes (ground-truth masks). The test frames are "
-            f"not read.\n\n## Every held-out object\n\n{final}\n\n")
+            f"not scored.\n\n## Every held-out object\n\n{final}\n\n")
     if plot:
         text += (f"## Learning curve ({len(sampled.items)} fixed held-out objects)\n\n![learning curve]({plot.name})"
                  f"\n\n{_curve_table(records)}\n\n")
