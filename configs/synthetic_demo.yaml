@@ -25,9 +25,9 @@
 # steps:
 #   A  lr 1e-3, warm-up 50 (this file): held-out median y 5.2°, x 18.6° (constant predictor 12.0°,
 #      87.4°), translation 1.24 cm.
-#   B  lr 2e-3, warm-up 100: noisier curve, x axis 42.8°-95.7° over steps 500-1000 against A's
-#      34.9°-57.4° (64 fixed held-out objects); its full-length result: see the README.
-#   A kept: doubling the learning rate did not speed up the lagging x axis.
+#   B  lr 2e-3, warm-up 100: y 5.6°, x 19.5°, translation 1.42 cm; a noisier curve (x axis
+#      42.8°-95.7° over steps 500-1000 against A's 34.9°-57.4°, 64 fixed held-out objects).
+#   A kept: better on all three; doubling the learning rate did not speed up the lagging x axis.
 name: synthetic_demo
 seed: 1677330429
 model:
