@@ -12,8 +12,9 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="data seed")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--validate", action="store_true",
-                        help="hold every 5th training scene out of training and draw the learning curve on it "
-                             "(how recipes are chosen: never on the test frames)")
+                        help="hold every 5th training scene out of training, draw the learning curve on it and "
+                             "score every held-out object instead of the test frames (eval/validation.md): "
+                             "how recipes are chosen")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
 
