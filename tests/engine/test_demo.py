@@ -1,10 +1,22 @@
-"""The demo's pieces: the validation split, the learning-curve plot and table, an interrupted run."""
+"""The demo's pieces: the validation split, the learning-curve plot and table, the timed training hooks."""
 
 import json
+import time
+from types import SimpleNamespace
 
 import pytest
+from engine_helpers import tiny_overrides
 
-from hspose.engine.demo import hold_out_scenes, learning_curve_table, plot_learning_curve
+from hspose.config import load_config
+from hspose.engine.demo import (
+    TimedHook,
+    hold_out_scenes,
+    learning_curve_table,
+    plot_learning_curve,
+    run_demo,
+    training_time_parts,
+)
+from hspose.engine.train import Trainer, latest_checkpoint
 
 
 def _records(path, steps=(0, 100, 200)):
@@ -39,3 +51,88 @@ def test_learning_curve_plot_and_table(tmp_path):
     assert "| network, step 0 | 80.0 | 90.0 | 3.00 |" in table
     assert "| network, step 200 | 20.0 | 20.0 | 1.00 |" in table
     assert "| constant predictor (training mean axes) | 15.1 | 66.9 | — |" in table
+
+
+class _Counting:
+    """A hook that counts its moments and fails on demand."""
+
+    def __init__(self, fail_after_step=False):
+        self.calls, self.fail_after_step = [], fail_after_step
+
+    def before_train(self):
+        self.calls.append("before_train")
+
+    def before_step(self):
+        self.calls.append("before_step")
+
+    def after_step(self):
+        self.calls.append(("after_step", self.trainer.step))
+        time.sleep(0.02)
+        if self.fail_after_step:
+            raise RuntimeError("hook failed")
+
+    def after_train(self):
+        self.calls.append("after_train")
+
+
+def test_timed_hook_forwards_every_moment_and_counts_its_time():
+    seconds = {}
+    inner = _Counting()
+    timed = TimedHook(inner, seconds)
+    timed.trainer = SimpleNamespace(step=7)  # what register_hooks does
+    assert inner.trainer.step == 7 and timed.trainer is inner.trainer
+    for moment in ("before_train", "before_step", "after_step", "after_train"):
+        getattr(timed, moment)()
+    assert inner.calls == ["before_train", "before_step", ("after_step", 7), "after_train"]
+    assert list(seconds) == ["_Counting"] and 0.02 <= seconds["_Counting"] < 1.0
+    failing = TimedHook(_Counting(fail_after_step=True), seconds)
+    failing.trainer = SimpleNamespace(step=1)
+    with pytest.raises(RuntimeError, match="hook failed"):
+        failing.after_step()
+    assert seconds["_Counting"] >= 0.04  # the failed call's time is counted too
+
+
+def test_training_time_parts_add_up_to_the_stage():
+    parts = training_time_parts(100.0, 4.0, {"LearningCurve": 6.0, "PreciseBatchNorm": 3.0,
+                                             "PeriodicCheckpointer": 1.5, "ProgressBar": 0.5, "MetricsLogger": 1.0})
+    assert parts["curve validation"] == 6.0 and parts["precise BN"] == 3.0 and parts["checkpoints"] == 1.5
+    assert parts["data loading (waiting for the worker)"] == 4.0
+    assert parts["logging (progress, metrics, TensorBoard)"] == 1.5
+    assert next(iter(parts)).startswith("steps") and parts[next(iter(parts))] == 84.0
+    assert sum(parts.values()) == pytest.approx(100.0)
+
+
+def test_timed_default_hooks_train_as_usual(synthetic_root, tmp_path):
+    """The demo wraps the trainer's own hooks: they still checkpoint and draw the curve."""
+    config = load_config(None, tiny_overrides(synthetic_root, tmp_path, 2, **{"eval.curve_every": 1,
+                                                                               "eval.curve_samples": 2}))
+    trainer = Trainer(config)
+    seconds = {}
+    trainer.register_hooks([TimedHook(hook, seconds) for hook in trainer.build_hooks()])
+    assert trainer.run()["step"] == 2
+    assert latest_checkpoint(tmp_path).name == "step_0000002.pt"
+    assert len((tmp_path / "learning_curve.jsonl").read_text().splitlines()) == 3  # steps 0, 1, 2
+    assert {"LearningCurve", "PeriodicCheckpointer", "PreciseBatchNorm"} <= set(seconds)
+    assert seconds["LearningCurve"] > 0 and seconds["PeriodicCheckpointer"] > 0
+
+
+def test_validate_scores_the_held_out_scenes_and_never_the_test_frames(tmp_path, monkeypatch):
+    def no_test_frames(*args, **kwargs):
+        raise AssertionError("--validate must not score the test frames")
+
+    monkeypatch.setattr("hspose.engine.evaluate.evaluate_model", no_test_frames)
+    tiny = {"model.encoder_channels": "[8, 8, 16, 16, 16]", "model.head_hidden": "[16, 8, 8]", "data.num_points": 128,
+            "data.workers": 0, "train.steps": 2, "train.batch_size": 2, "train.threads": 1,
+            "train.tensorboard": "false", "train.precise_bn_batches": 1, "eval.curve_every": 1, "eval.curve_samples": 3}
+    report = run_demo(tmp_path / "demo", train_frames=10, test_frames=2, workers=1, frames_per_scene=2,
+                      overrides=[f"{k}={v}" for k, v in tiny.items()], validate=True)
+    assert report == tmp_path / "demo" / "eval" / "validation.md"
+    held = (tmp_path / "demo" / "data" / "Real" / "validation_list.txt").read_text().split()
+    assert held and all(frame.startswith("train/") for frame in held)
+    text = report.read_text()
+    count = int(text.split("scored on the ")[1].split(" objects")[0])
+    assert count > 0
+    rows = [line for line in text.splitlines() if line.startswith("| network, step 2 |")]
+    assert len(rows) == 2  # every held-out object, and the curve's last record
+    assert "| constant predictor (training mean axes) |" in text and "Training, by part:" in text
+    assert (tmp_path / "demo" / "eval" / "learning_curve.png").is_file()
