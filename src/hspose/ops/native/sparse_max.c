@@ -43,6 +43,13 @@ static inline T pre_##S(const T *d, const T *kernel, int64_t sc, int64_t c) {   
     return d[0] * kernel[c] + d[1] * kernel[sc + c] + d[2] * kernel[2 * sc + c];                    \
 }                                                                                                   \
                                                                                                     \
+/* The scalar running max: a strictly greater value or a NaN replaces it (first maximal wins). */   \
+static inline void update_max_##S(T v, int32_t j, T *best, int32_t *win) {                         \
+    const int better = v > *best || v != v;                                                         \
+    *best = better ? v : *best;                                                                     \
+    *win = better ? j : *win;                                                                       \
+}                                                                                                   \
+                                                                                                    \
 static inline vec_##S load_##S(const T *p) {                                                        \
     vec_##S v;                                                                                      \
     memcpy(&v, p, sizeof v);                                                                        \
@@ -106,10 +113,7 @@ int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T 
                 else if (s)                                                                         \
                     for (int64_t c = 0; c < n; ++c) {                                               \
                         const T p = pre_##S(dj, kc, sc, c);                                         \
-                        const T v = (p < 0 ? (T)0 : p) * s[c];                                      \
-                        const int better = v > oc[c] || v != v;                                     \
-                        oc[c] = better ? v : oc[c];                                                 \
-                        win[c] = better ? (int32_t)j : win[c];                                      \
+                        update_max_##S((p < 0 ? (T)0 : p) * s[c], (int32_t)j, oc + c, win + c);    \
                     }                                                                               \
                 else if (j == 0)                                                                    \
                     for (int64_t c = 0; c < n; ++c) {                                               \
@@ -118,10 +122,7 @@ int response_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t sc, const T 
                     }                                                                               \
                 else                                                                                \
                     for (int64_t c = 0; c < n; ++c) {                                               \
-                        const T v = pre_##S(dj, kc, sc, c);                                         \
-                        const int better = v > oc[c] || v != v;                                     \
-                        oc[c] = better ? v : oc[c];                                                 \
-                        win[c] = better ? (int32_t)j : win[c];                                      \
+                        update_max_##S(pre_##S(dj, kc, sc, c), (int32_t)j, oc + c, win + c);      \
                     }                                                                               \
             }                                                                                       \
             if (winner)                                                                             \
@@ -191,10 +192,7 @@ int gather_max_forward_##S(int64_t r0, int64_t r1, int64_t k, int64_t ch, const 
             for (int64_t j = 1; j < k; ++j) {                                                       \
                 const T *f = features + nb[j] * ch + c0;                                            \
                 for (int64_t c = 0; c < n; ++c) {                                                   \
-                    const T v = f[c];                                                               \
-                    const int better = v > oc[c] || v != v;                                         \
-                    oc[c] = better ? v : oc[c];                                                     \
-                    win[c] = better ? (int32_t)j : win[c];                                          \
+                    update_max_##S(f[c], (int32_t)j, oc + c, win + c);                               \
                 }                                                                                   \
             }                                                                                       \
             if (winner)                                                                             \
