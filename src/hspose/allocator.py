@@ -4,9 +4,10 @@ glibc serves every allocation above its mmap threshold (128 KiB, raised dynamica
 32 MiB) with a fresh ``mmap`` and unmaps it on free. A forward pass allocates and frees tensors of
 tens to hundreds of MB (the heads' (B·N, 1024) activations, the float64 Gram blocks of the
 neighbour search), so each call page-faults all of them in again, and the kernel zeroes every page.
-Raising the mmap and trim thresholds makes those blocks come from the heap and stay there:
-measured on the 2-core machine, a D0 batch-32 forward used 22 % less CPU time and a D0 training
-step 6 % less (benchmarks/bench_inference.py, bench_train.py print the rows with and without).
+Raising the mmap and trim thresholds makes those blocks come from the heap and stay there. The
+benchmarks print hspose with and without it (benchmarks/bench_inference.py, bench_train.py; the
+README's Speed tables: D0 batch-32 inference 7.15x against 5.72x, the D0 training step 4.92x
+against 4.51x of the official code).
 
 The cost is that the process keeps its peak heap mapped after the peak has passed. hspose's entry
 points (the CLI, ``train``, ``PoseEstimator``) call :func:`retain_freed_memory`; set

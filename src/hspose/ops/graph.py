@@ -8,7 +8,7 @@ from torch import Tensor
 
 from hspose.ops import native
 from hspose.ops.knn import knn_gather
-from hspose.ops.sparse_max import gather_max
+from hspose.ops.sparse_max import flat_rows, gather_max
 
 __all__ = ["cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool",
            "upsample_nearest", "add_upsampled_", "add_parts_"]
@@ -89,7 +89,7 @@ def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
     if torch.compiler.is_exporting():
         batch = torch.arange(b, device=features.device).unsqueeze(1)
         return features[batch, nearest]
-    flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
+    flat = flat_rows(nearest, m)
     rows = features.reshape(b * m, c)
     if torch.is_grad_enabled() and features.requires_grad:
         out = _GatherRows.apply(rows, flat)
@@ -134,7 +134,7 @@ def add_upsampled_(out: Tensor, features: Tensor, nearest: Tensor) -> Tensor:
     native.check_index(nearest, m, "upsampling indices")
     if not (out.is_contiguous() and native.supports(out, features)):
         return out.add_(upsample_nearest(features, nearest))
-    flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
+    flat = flat_rows(nearest, m)
     return _AddUpsampled.apply(out, features.reshape(b * m, c).contiguous(), flat)
 
 
@@ -147,9 +147,8 @@ def add_parts_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: 
     while it is in cache); otherwise the terms are added one by one (:func:`add_upsampled_`).
     """
     b, n, c = out.shape
-    needs_grad = torch.is_grad_enabled() and any(
-        t.requires_grad for t in [out, *(f for f, _ in upsampled), *([per_object] if per_object is not None else [])])
     tensors = [out, *(f for f, _ in upsampled), per_object]
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
     if (needs_grad or len(upsampled) > 2 or torch.compiler.is_exporting() or not out.is_contiguous()
             or not native.supports(*tensors)):
         for features, nearest in upsampled:
@@ -164,7 +163,7 @@ def add_parts_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: 
             raise ValueError(f"upsampled term of shape {tuple(features.shape)}, {tuple(nearest.shape)} "
                              f"does not fit out {tuple(out.shape)}")
         native.check_index(nearest, m, "upsampling indices")
-        flat = (nearest + torch.arange(b, device=nearest.device).unsqueeze(1) * m).reshape(-1)
+        flat = flat_rows(nearest, m)
         flat_terms.append((features.reshape(b * m, c).contiguous(), flat))
     per_object = None if per_object is None else per_object.contiguous()
     native.add_rows_(out.view(b * n, c), flat_terms, per_object, n, relu)

@@ -41,10 +41,11 @@ def _rows_per_chunk(k: int, channels: int) -> int:
 
 
 def flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
-    """(B, N, k) indices into per-cloud rows → (B·N, k) indices into the flattened (B·M) rows."""
-    b, n, k = neighbors.shape
-    offsets = torch.arange(b, device=neighbors.device).view(b, 1, 1) * num_source
-    return (neighbors + offsets).reshape(b * n, k)
+    """(B, N, k) or (B, N) indices into per-cloud rows → (B·N, k) or (B·N,) indices into the
+    flattened (B·M) rows."""
+    b = neighbors.shape[0]
+    offsets = torch.arange(b, device=neighbors.device).view(b, *([1] * (neighbors.dim() - 1))) * num_source
+    return (neighbors + offsets).reshape(-1, *neighbors.shape[2:])
 
 
 def _max_and_winner(x: Tensor) -> tuple[Tensor, Tensor]:

@@ -162,6 +162,8 @@ def _parallel(function, total: int, work: int, *args) -> None:
         return
     with _lock:
         if _pool is None or _pool_size < threads:
+            if _pool is not None:
+                _pool.shutdown(wait=False)  # a wider pool replaces it; its idle threads exit
             _pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="hspose-native")
             _pool_size = threads
         pool = _pool

@@ -20,9 +20,9 @@
  * Forward loop order: rows outer; then one vector of W columns at a time with the neighbours
  * innermost, so the running max, the winner and the three kernel rows stay in registers (GCC
  * vector extensions: AVX-512, AVX2 or NEON, whatever -march=native offers); columns past the last
- * whole vector take the scalar loops. Tiling rows so that a block of support rows stays in L2 was
- * measured slower here (CPU time, interleaved: forward 108 vs 125 ms, backward 214 vs 373 ms with
- * column blocks); the hardware prefetchers prefer the plain order.
+ * whole vector take the scalar loops. Tiling rows so that a block of support rows stays in L2, and
+ * sweeping the backward one block of columns at a time, were both slower in an interleaved CPU-time
+ * comparison on the 2-core machine (not kept as a benchmark).
  */
 #include <math.h>
 #include <stdint.h>
