@@ -32,10 +32,11 @@ from pathlib import Path  # noqa: E402
 import torch  # noqa: E402
 
 from hspose.checkpoint import load_model  # noqa: E402
-from hspose.config import load_config  # noqa: E402
+from hspose.config import load_config, model_config  # noqa: E402
 from hspose.data.prepare import prepare  # noqa: E402
 from hspose.engine.evaluate import evaluate_model, summarize_seeds  # noqa: E402
 from hspose.engine.train import latest_checkpoint, train  # noqa: E402
+from hspose.fileio import atomic_write_json, atomic_write_text  # noqa: E402
 from hspose.evaluation.plots import plot_metric_vs_outlier_ratio  # noqa: E402
 from hspose.model.hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.synth import generate_dataset  # noqa: E402
@@ -86,6 +87,18 @@ def row_model(row):
     if row not in PAPER:
         raise ValueError(f"unknown row {row!r}; known: {', '.join([*PAPER, *NEIGHBOR_ROWS])}")
     return [f"model.preset={row}"]
+
+
+def trained_as(args, rows):
+    """For every row, the first row with the same network and recipe: K10 is D0 and K20 is E0 (same
+    config, same seed, so the same weights), and a row trained once is evaluated once."""
+    first = {}
+    same = {}
+    for row in rows:
+        config = row_config(args, row)
+        key = repr(model_config(config))
+        same[row] = first.setdefault(key, row)
+    return same
 
 
 def row_config(args, row):
@@ -144,7 +157,7 @@ def main(argv=None):
     results.setdefault("wall_s", {})
 
     def save():
-        results_path.write_text(json.dumps(results, indent=2, ensure_ascii=False))
+        atomic_write_json(results_path, results, indent=2, ensure_ascii=False)
 
     start = stage(f"data: {args.train_frames} train + {args.test_frames} test frames, seed {args.data_seed}")
     generate_dataset(args.out / "data", args.train_frames, args.test_frames, args.data_seed, workers=2, progress=True,
@@ -154,7 +167,12 @@ def main(argv=None):
     save()
 
     rows = results.setdefault("rows", {})
+    same = trained_as(args, args.rows)
     for row in args.rows:
+        if same[row] != row:
+            rows[row] = {**rows[same[row]], "same_network_as": same[row]}
+            save()
+            continue
         config = row_config(args, row)
         last = latest_checkpoint(config.train.out_dir)
         if not (last and last.name == f"step_{args.steps:07d}.pt"):
@@ -291,7 +309,7 @@ def write_docs(args, results):
     notes = args.docs.with_suffix(".notes.md")
     if notes.is_file():
         lines += [notes.read_text()]
-    args.docs.write_text("\n".join(lines))
+    atomic_write_text(args.docs, "\n".join(lines))
 
 
 def results_path_rel(args):

@@ -5,6 +5,8 @@
 # 0.99, no gradient centralisation; the reasons are written there), so that every row learns
 # orientation within a CPU budget. See docs/results-synthetic.md for what that does and does not
 # say about the paper.
+# data.num_points 512 (paper 1028), as the demo: half the cost per step, so that the rows at 1,500
+# steps fit the study's two-hour budget on 2 cores.
 name: study_synthetic
 seed: 1677330429
 model:
@@ -12,7 +14,7 @@ model:
   encoder_channels: [32, 32, 64, 64, 128]
   head_hidden: [128, 64, 64]
   head_dropout: 0.0
-data: {root: runs/study/data, sources: [Real], workers: 1}
+data: {root: runs/study/data, sources: [Real], workers: 1, num_points: 512}
 train:
   steps: 1500
   batch_size: 8
