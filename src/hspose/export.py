@@ -44,9 +44,10 @@ from torch import Tensor, nn
 from hspose.data.preprocess import NUM_POINTS
 from hspose.fileio import atomic_write_bytes
 from hspose.inference import default_keep_sets, draw_keep_sets, frame_generator
+from hspose.ops import native
 
 __all__ = ["InferenceGraph", "ExportMismatch", "export_onnx", "default_tolerance", "compare_onnx", "random_clouds",
-           "ONNX_OUTPUTS", "build_onnx"]
+           "tiled_quantised_clouds", "ONNX_OUTPUTS", "build_onnx"]
 
 log = logging.getLogger(__name__)
 ONNX_OUTPUTS = ("rotation", "translation", "size")
@@ -91,17 +92,31 @@ def random_clouds(batch: int, num_points: int = NUM_POINTS, seed: int = 0) -> tu
     return points.astype(np.float32), rng.integers(0, 6, size=batch).astype(np.int64)
 
 
-def _torch_poses(model, points, category, keep1, keep2):
-    with torch.inference_mode():
+def tiled_quantised_clouds(batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """300 mm-grid points tiled to 1028: exact duplicates and exactly tied grid distances everywhere,
+    as clouds from quantised depth have them (the hard case for matching neighbour order)."""
+    rng = np.random.default_rng(seed)
+    base = np.round(rng.normal(size=(batch, 300, 3)) * [0.05, 0.05, 0.02] / 0.001) * 0.001 + [0.1, -0.05, 0.7]
+    tiled = np.concatenate([base] * 3 + [base[:, :128]], axis=1).astype(np.float32)
+    return tiled, (np.arange(batch) % 6).astype(np.int64)
+
+
+def _torch_poses(model, points, category, keep1, keep2, use_native: bool = False):
+    with torch.inference_mode(), contextlib.nullcontext() if use_native else native.disabled():
         out = model(torch.from_numpy(points), torch.from_numpy(category),
                     neighbors={"pool1_keep": keep1, "pool2_keep": keep2})
     return {name: getattr(out, name).numpy() for name in ONNX_OUTPUTS}
 
 
-def compare_onnx(session, model, points: np.ndarray, category: np.ndarray, seed: int = 0) -> dict[str, float]:
-    """Max |ONNX − PyTorch| per output on one batch, with keep-sets drawn from ``seed``."""
+def compare_onnx(session, model, points: np.ndarray, category: np.ndarray, seed: int = 0,
+                 use_native: bool = False) -> dict[str, float]:
+    """Max |ONNX − PyTorch| per output on one batch, with keep-sets drawn from ``seed``.
+
+    PyTorch runs its operator path, the one the graph was traced from; ``use_native`` compares
+    with the native CPU kernels instead (what ``HSPose`` runs by default), whose own rounding can
+    move a near-tied feature-space neighbour (``benchmarks/bench_onnx.py`` prints both)."""
     keep1, keep2 = draw_keep_sets(frame_generator(seed), points.shape[1], model.config.pool_rate)
-    expected = _torch_poses(model, points, category, keep1, keep2)
+    expected = _torch_poses(model, points, category, keep1, keep2, use_native)
     got = session.run(list(ONNX_OUTPUTS), {"points": points, "category": category,
                                            "pool1_keep": keep1.numpy(), "pool2_keep": keep2.numpy()})
     return {name: float(np.abs(g - expected[name]).max()) for name, g in zip(ONNX_OUTPUTS, got)}
@@ -113,9 +128,9 @@ def default_tolerance(config) -> float:
     Both runtimes centre the cloud with the same float64-accumulated centroid
     (:func:`hspose.ops.graph.cloud_centroid`) and rank float64 distances with an index tie-break
     (``hspose.ops.knn``), so they pick the same neighbours — feature space (RF-F) and clouds from
-    quantised depth with exact duplicates included. Measured worst differences (full-size nets,
-    batch 1 and 8): random clouds 9.5e-7 (A0), 1.1e-6 (D0), 6.5e-6 (E0); tiled mm-grid clouds
-    7.7e-7, 3.3e-7, 1.0e-6. ``config`` is kept for callers that want a per-preset rule.
+    quantised depth with exact duplicates included. ``benchmarks/bench_onnx.py`` measures the worst
+    differences per preset and cloud type (the README has its numbers); they are far below this
+    tolerance. ``config`` is kept for callers that want a per-preset rule.
     """
     return 1e-4
 

@@ -9,7 +9,7 @@ import hspose.export as export
 from hspose.checkpoint import save_checkpoint
 from hspose.cli import main
 from hspose.data.preprocess import frame_object_points
-from hspose.export import ExportMismatch, compare_onnx, export_onnx, random_clouds
+from hspose.export import ExportMismatch, compare_onnx, export_onnx, random_clouds, tiled_quantised_clouds
 from hspose.inference import PoseEstimator
 
 CATEGORIES = [o[0] for o in OBJECTS]
@@ -61,14 +61,6 @@ def test_onnx_matches_pytorch_on_random_clouds(exported, batch):
         assert max(diff.values()) < 1e-4, (seed, diff)
 
 
-def _tiled_quantised_clouds(batch, seed=0):
-    """300 mm-grid points tiled to 1028: exact duplicates and exactly tied grid distances everywhere."""
-    rng = np.random.default_rng(seed)
-    base = np.round(rng.normal(size=(batch, 300, 3)) * [0.05, 0.05, 0.02] / 0.001) * 0.001 + [0.1, -0.05, 0.7]
-    tiled = np.concatenate([base] * 3 + [base[:, :128]], axis=1).astype(np.float32)
-    return tiled, (np.arange(batch) % 6).astype(np.int64)
-
-
 @pytest.mark.parametrize("batch", [1, 8])
 def test_onnx_matches_pytorch_on_depth_clouds(exported, scene, batch):
     """Clouds from a mm-quantised depth image hold exact duplicates (the 256x256 nearest crop repeats
@@ -78,7 +70,7 @@ def test_onnx_matches_pytorch_on_depth_clouds(exported, scene, batch):
     import onnxruntime
 
     session = onnxruntime.InferenceSession(str(exported["path"]), providers=["CPUExecutionProvider"])
-    for points, category in (_scene_clouds(scene, batch), _tiled_quantised_clouds(batch, seed=batch)):
+    for points, category in (_scene_clouds(scene, batch), tiled_quantised_clouds(batch, seed=batch)):
         for seed in (0, 1):
             diff = compare_onnx(session, exported["model"], points, category, seed=seed)
             assert max(diff.values()) < 1e-4, (seed, diff)
@@ -88,7 +80,7 @@ def test_onnx_matches_pytorch_on_depth_clouds(exported, scene, batch):
 def test_export_feature_knn_presets_on_quantised_clouds(preset, tmp_path):
     """RF-F (feature-space kNN) presets pass the same 1e-4 check on random and tiled quantised clouds."""
     model = small_model(preset, seed=3)
-    extra = [_tiled_quantised_clouds(b, seed=b) for b in (1, 8)]
+    extra = [tiled_quantised_clouds(b, seed=b) for b in (1, 8)]
     report = export_onnx(model, tmp_path / f"{preset}.onnx", check_batches=(1, 8), extra_checks=extra)
     assert report["max_abs_diff"] < 1e-4 and len(report["checks"]) == 4
 
@@ -141,3 +133,25 @@ def test_non_onnx_file_is_refused(tmp_path):
     onnx.save(onnx.helper.make_model(graph), path)
     with pytest.raises(ValueError, match="not an hspose ONNX export"):
         PoseEstimator.from_onnx(path)
+
+
+def test_the_export_check_compares_with_the_traced_operator_path(monkeypatch):
+    """compare_onnx's reference is the PyTorch operator path (what the graph was traced from), not
+    the native kernels, whose own rounding differs in the last bits."""
+    from hspose.export import _torch_poses
+    from hspose.inference import draw_keep_sets
+    from hspose.ops import native
+    from hspose.seeding import frame_generator
+
+    if not native.available():
+        pytest.skip("no native build here")
+    model = small_model("D0", seed=3)
+    points, category = random_clouds(8, seed=5)
+    keep = draw_keep_sets(frame_generator(0), 1028, model.config.pool_rate)
+    reference = _torch_poses(model, points, category, *keep)
+    with_native = _torch_poses(model, points, category, *keep, use_native=True)
+    monkeypatch.setattr(native, "supports", lambda *tensors: False)
+    operators = _torch_poses(model, points, category, *keep, use_native=True)
+    for name in reference:
+        np.testing.assert_array_equal(reference[name], operators[name])
+    assert np.abs(with_native["rotation"] - operators["rotation"]).max() > 0  # the two paths do differ

@@ -56,3 +56,30 @@ def test_only_cpu_float_tensors_are_taken():
     assert native.supports(torch.zeros(2), None, torch.zeros(2))
     assert not native.supports(torch.zeros(2, dtype=torch.bfloat16))
     assert not native.supports(torch.zeros(2), torch.zeros(2, dtype=torch.float64))
+
+
+def test_disabled_switches_off_this_thread_only():
+    if not native.available():
+        pytest.skip("no native build here")
+    import threading
+
+    t = torch.zeros(3)
+    assert native.supports(t)
+    seen = []
+    with native.disabled():
+        assert not native.supports(t)
+        with native.disabled():
+            assert not native.supports(t)
+        assert not native.supports(t)  # the outer block still holds
+        worker = threading.Thread(target=lambda: seen.append(native.supports(t)))
+        worker.start()
+        worker.join()
+    assert seen == [True] and native.supports(t)
+
+
+def test_disabled_is_restored_after_an_error():
+    if not native.available():
+        pytest.skip("no native build here")
+    with pytest.raises(KeyError), native.disabled():
+        raise KeyError("x")
+    assert native.supports(torch.zeros(3))

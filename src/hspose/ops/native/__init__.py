@@ -14,6 +14,7 @@ which computes the same values (the products may round differently in the last b
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -42,6 +43,7 @@ PARALLEL_MIN_WORK = 1 << 18
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _tried = False
+_switched_off = threading.local()  # per thread: a caller's disabled() block leaves other threads alone
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
 
@@ -145,9 +147,27 @@ def available() -> bool:
     return library() is not None
 
 
+@contextlib.contextmanager
+def disabled():
+    """Run the PyTorch operator path in this thread, as an exported graph computes it.
+
+    The native kernels sum in their own order, so their float32 features differ from the operator
+    path's in the last bits; feature-space neighbour selection (RF-F) can then order a near-tie
+    differently. ``hspose.export`` checks a graph against the path it was traced from."""
+    depth = getattr(_switched_off, "depth", 0)
+    _switched_off.depth = depth + 1
+    try:
+        yield
+    finally:
+        _switched_off.depth = depth
+
+
 def supports(*tensors: Tensor | None) -> bool:
-    """Whether the native kernels can take these tensors (CPU, float32 or float64, not exporting)."""
+    """Whether the native kernels can take these tensors (CPU, float32 or float64, not exporting,
+    not inside :func:`disabled`)."""
     first = next(t for t in tensors if t is not None)
+    if getattr(_switched_off, "depth", 0):
+        return False
     return (first.device.type == "cpu" and first.dtype in _SUFFIX and not torch.compiler.is_exporting()
             and all(t is None or (t.device.type == "cpu" and t.dtype == first.dtype) for t in tensors)
             and available())
