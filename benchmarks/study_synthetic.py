@@ -36,8 +36,8 @@ from hspose.config import load_config, model_config  # noqa: E402
 from hspose.data.prepare import prepare  # noqa: E402
 from hspose.engine.evaluate import evaluate_model, summarize_seeds  # noqa: E402
 from hspose.engine.train import latest_checkpoint, train  # noqa: E402
-from hspose.fileio import atomic_write_json, atomic_write_text  # noqa: E402
 from hspose.evaluation.plots import plot_metric_vs_outlier_ratio  # noqa: E402
+from hspose.fileio import atomic_write_json, atomic_write_text  # noqa: E402
 from hspose.model.hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.synth import generate_dataset  # noqa: E402
 
@@ -147,13 +147,26 @@ def main(argv=None):
     parser.add_argument("--outlier-ratios", nargs="+", type=float, default=[0.0, 0.1, 0.2, 0.3, 0.4])
     parser.add_argument("--neighbors", nargs="+", type=int, default=[3, 5, 10, 20, 30, 40])
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results-synthetic.md")
+    parser.add_argument("--docs-only", action="store_true",
+                        help="only regenerate --docs from the JSON beside it (no training or evaluation)")
     args = parser.parse_args(argv)
+    if args.docs_only:
+        data = json.loads(args.docs.with_suffix(".json").read_text())
+        atomic_write_text(args.docs, write_docs(data, args.docs))
+        print(f"wrote {args.docs}")
+        return
     for row in args.rows:
         row_model(row)  # an unknown row is an error before hours of work
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "study.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results["command"] = " ".join([Path(sys.executable).name, *sys.argv])
+    results["setup"] = {
+        "config": Path(args.config).name, "steps": args.steps, "rows": args.rows, "data_seed": args.data_seed,
+        "train_frames": args.train_frames, "test_frames": args.test_frames,
+        "frames_per_scene": args.frames_per_scene, "eval_seeds": args.eval_seeds,
+        "num_points": row_config(args, args.rows[0]).data.num_points,
+        "eval_seed": row_config(args, args.rows[0]).eval.seed}
     results.setdefault("wall_s", {})
 
     def save():
@@ -205,6 +218,17 @@ def main(argv=None):
                          for r in args.outlier_ratios}
         results["wall_s"][f"outliers_{row}"] = time.perf_counter() - start
         save()
+    keep_sets = results.setdefault("keep_sets", {})
+    for row in args.outlier_rows:
+        if row in keep_sets or row not in args.rows:
+            continue
+        start = stage(f"fixed pooling keep-sets {row}")
+        config = row_config(args, row)
+        model = load_model(latest_checkpoint(config.train.out_dir))
+        keep_sets[row] = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
+                                        fixed_keep_sets=True)["metrics"].summary()["mean"]
+        results["wall_s"][f"keep_sets_{row}"] = time.perf_counter() - start
+        save()
     image_dir = args.docs.parent / "images"
     image_dir.mkdir(parents=True, exist_ok=True)
     if outliers:
@@ -218,31 +242,141 @@ def main(argv=None):
                                 for b in (1, 8)}
         results["wall_s"]["neighbors"] = time.perf_counter() - start
         save()
-    write_docs(args, results)
-    print(f"\nwrote {args.docs} and {results_path}")
+    atomic_write_json(args.docs.with_suffix(".json"), results, indent=2, ensure_ascii=False)
+    atomic_write_text(args.docs, write_docs(results, args.docs))
+    print(f"\nwrote {args.docs}, {args.docs.with_suffix('.json')} and {results_path}")
 
 
-def write_docs(args, results):
+def paper_order_pairs(rows, metric):
+    """Every pair of ablation rows on ``metric``: ``agree`` where the pair is ordered as in the paper,
+    ``disagree`` where it is reversed, ``within_noise`` where the two rows here differ by no more than
+    the larger standard deviation, ``paper_tie`` where the paper has them equal."""
+    index = METRICS.index(metric)
+    names = [row for row in PAPER if row in rows and "same_network_as" not in rows[row]]
+    out = {"agree": [], "disagree": [], "within_noise": [], "paper_tie": []}
+    for i, first in enumerate(names):
+        for second in names[i + 1:]:
+            (m1, s1), (m2, s2) = rows[first]["stats"]["mean"][metric], rows[second]["stats"]["mean"][metric]
+            paper = PAPER[first][index] - PAPER[second][index]
+            ours = m1 - m2
+            pair = (first, second) if paper > 0 or (paper == 0 and ours >= 0) else (second, first)
+            if paper == 0:
+                out["paper_tie"].append(pair)
+            elif abs(ours) <= max(s1, s2):
+                out["within_noise"].append(pair)
+            else:
+                out["agree" if (ours > 0) == (paper > 0) else "disagree"].append(pair)
+    return out
+
+
+def ranking(values):
+    """``E0 75.3 > D0 74.7 > …`` from {row: value}, best first."""
+    return " > ".join(f"{row} {value:.1f}" for row, value in sorted(values.items(), key=lambda kv: -kv[1]))
+
+
+ORDER_METRICS = ("IoU75", "5°2cm", "10°2cm")
+OUTLIER_METRICS = ("IoU50", "IoU75", "5°5cm", "10°5cm", "10°10cm", "5cm")
+
+
+def findings(results):
+    """The prose numbers of the report, every one computed here from the study's JSON."""
     rows = results["rows"]
+    ablation = {row: data for row, data in rows.items() if row in PAPER}
+    lines = ["## Findings (generated from the JSON)", ""]
+    if ablation:
+        floor = {m: min(ablation.items(), key=lambda kv: kv[1]["stats"]["mean"][m][0]) for m in ("10°5cm", "5°5cm")}
+        lines.append("**Orientation.** The lowest row on 10°5cm is "
+                     f"{floor['10°5cm'][0]} with {floor['10°5cm'][1]['stats']['mean']['10°5cm'][0]:.1f}, and on 5°5cm "
+                     f"{floor['5°5cm'][0]} with {floor['5°5cm'][1]['stats']['mean']['5°5cm'][0]:.1f}; the highest on "
+                     "10°5cm is " + max(ablation.items(), key=lambda kv: kv[1]["stats"]["mean"]["10°5cm"][0])[0] +
+                     f" with {max(d['stats']['mean']['10°5cm'][0] for d in ablation.values()):.1f}.")
+        lines.append("")
+        lines.append("**The paper's ordering.** Every pair of ablation rows, ordered by the paper's value; a pair "
+                     "counts only where its two rows here differ by more than the larger of their standard "
+                     "deviations.")
+        lines.append("")
+        lines.append("| metric | ordered as in the paper | reversed | within noise here | tied in the paper | "
+                     "here, best first | paper, best first |")
+        lines.append("|---|---:|---:|---:|---:|---|---|")
+        for metric in ORDER_METRICS:
+            pairs = paper_order_pairs(ablation, metric)
+            index = METRICS.index(metric)
+            ours = {row: data["stats"]["mean"][metric][0] for row, data in ablation.items()}
+            paper = {row: PAPER[row][index] for row in ablation}
+            reversed_pairs = ", ".join(f"{a} > {b}" for a, b in pairs["disagree"]) or "none"
+            lines.append(f"| {metric} | {len(pairs['agree'])} | {len(pairs['disagree'])} ({reversed_pairs}) | "
+                         f"{len(pairs['within_noise'])} | {len(pairs['paper_tie'])} | {ranking(ours)} | "
+                         f"{ranking(paper)} |")
+        lines.append("")
+    outliers = results.get("outliers") or {}
+    if len(outliers) >= 2:
+        first, second = list(outliers)[:2]
+        ratios = sorted(outliers[first], key=float)
+        low, high = ratios[0], ratios[-1]
+        cells = []
+        slower = 0
+        for metric in OUTLIER_METRICS:
+            kept = {}
+            for row in (first, second):
+                start, end = 100 * outliers[row][low][metric], 100 * outliers[row][high][metric]
+                kept[row] = end / start if start > 0 else float("nan")
+                cells.append(f"{metric} {row} {start:.1f} → {end:.1f}")
+            slower += kept[second] > kept[first]
+        lines.append(f"**Outliers.** From {100 * float(low):.0f} % to {100 * float(high):.0f} % background points: "
+                     + "; ".join(cells) + f". {second} keeps a larger fraction of its clean score than {first} on "
+                     f"{slower} of {len(OUTLIER_METRICS)} metrics (the paper: HS-Pose degrades more slowly than "
+                     "GPV-Pose).")
+        lines.append("")
+    keep = results.get("keep_sets") or {}
+    if keep:
+        cells = []
+        for row, fixed in keep.items():
+            (iou, iou_std), (pose, pose_std) = (rows[row]["stats"]["mean"][m] for m in ("IoU50", "10°5cm"))
+            cells.append(f"{row} IoU50 {100 * fixed['IoU50']:.1f} with the exported default keep-sets against "
+                         f"{iou:.1f} ± {iou_std:.1f} with per-frame draws, 10°5cm {100 * fixed['10°5cm']:.1f} against "
+                         f"{pose:.1f} ± {pose_std:.1f}")
+        lines.append("**Fixed pooling keep-sets** (what an ONNX runtime fed the stored default computes, "
+                     "`evaluate_model(fixed_keep_sets=True)`): " + "; ".join(cells) + ".")
+        lines.append("")
+    trained_k = {NEIGHBOR_ROWS[row]: data for row, data in rows.items() if row in NEIGHBOR_ROWS}
+    if len(trained_k) >= 2:
+        cells = []
+        for metric in NEIGHBOR_METRICS:
+            best = max(trained_k, key=lambda k: trained_k[k]["stats"]["mean"][metric][0])
+            index = NEIGHBOR_METRICS.index(metric)
+            paper_best = max((k for k in PAPER_NEIGHBORS if k in trained_k), key=lambda k: PAPER_NEIGHBORS[k][index])
+            cells.append(f"{metric} peaks at k = {best} here ({trained_k[best]['stats']['mean'][metric][0]:.1f}) and "
+                         f"at k = {paper_best} in the paper among the same k")
+        lines.append("**Neighbour number.** " + "; ".join(cells) + ".")
+        lines.append("")
+    return lines
+
+
+def write_docs(results, docs):
+    """``docs`` (the markdown report) from the study's JSON and the hand-written notes beside it; the
+    JSON is copied next to it, so ``tests/engine/test_study_synthetic.py`` can regenerate the report."""
+    setup, rows = results["setup"], results["rows"]
     lines = [
         "# Synthetic benchmark study",
         "",
-        "Produced by `benchmarks/study_synthetic.py` (the numbers below are the ones it printed into "
-        f"`{results_path_rel(args)}`). Command: `{results['command']}`.",
+        "Produced by `benchmarks/study_synthetic.py` from the numbers in "
+        f"[`{docs.with_suffix('.json').name}`]({docs.with_suffix('.json').name}) (a copy of its `study.json`); "
+        f"regenerate this page with `--docs-only`. Command: `{results['command']}`.",
         "",
         "## Setup",
-        f"- Data: `hspose synth` with seed {args.data_seed}: {args.train_frames} training frames and "
-        f"{args.test_frames} held-out test frames ({args.frames_per_scene} views per tabletop layout, disjoint "
-        "object instances), REAL275 intrinsics, sensor noise on; "
-        "`hspose prepare` made the labels. Test inputs come from the generator's imperfect Mask R-CNN-like "
-        "detections.",
-        f"- Training: `{Path(args.config).name}` for every row, only the model section changes (preset, or the "
+        f"- Data: `hspose synth` with seed {setup['data_seed']}: {setup['train_frames']} training frames and "
+        f"{setup['test_frames']} held-out test frames ({setup['frames_per_scene']} views per tabletop layout, "
+        "disjoint object instances), REAL275 intrinsics, sensor noise on; `hspose prepare` made the labels. Test "
+        "inputs come from the generator's imperfect Mask R-CNN-like detections.",
+        f"- Training: `{setup['config']}` for every row, only the model section changes (preset, or the "
         f"neighbour count of the K rows): the paper's architecture with narrow channels (encoder "
-        f"32/32/64/64/128, heads 128/64/64), the same {args.steps} steps of batch 8 for every row, the "
-        "config's recipe (see its comments), the official augmentation, no dropout, BatchNorm statistics "
-        "recomputed at the end (precise BN), training seed 1677330429, 2 CPU threads.",
-        f"- Evaluation: NOCS metric (legacy IoU, as papers report), mean ± std over {args.eval_seeds} evaluation "
-        "seeds (point sampling and pooling keep-sets), AP in percent.",
+        f"32/32/64/64/128, heads 128/64/64), {setup['num_points']} points per cloud, the same {setup['steps']} "
+        "steps of batch 8 for every row (same steps, not same wall time), the config's recipe (see its "
+        "comments), the official augmentation, no dropout, BatchNorm statistics recomputed at the end "
+        "(precise BN), training seed 1677330429, 2 CPU threads. A row with the same network as an earlier "
+        "one (K10 is D0, K20 is E0) is that row's training, not a second run.",
+        f"- Evaluation: NOCS metric (legacy IoU, as papers report), mean ± std over {setup['eval_seeds']} "
+        "evaluation seeds (point sampling and pooling keep-sets), AP in percent.",
         "",
         "## Ablation rows",
         "",
@@ -258,7 +392,8 @@ def write_docs(args, results):
         lines.append(f"| {row} | " + " | ".join(str(v) for v in PAPER[row]) + " |")
     lines += ["", "### Which rows move the same way as in the paper",
               "For every row and metric: the sign of its difference to A0 here and in the paper "
-              "(`=` same direction, `≠` opposite, `·` a change smaller than one standard deviation here).", "",
+              "(`=` same direction, `≠` opposite, `·` no change: here within one standard deviation, or the "
+              "paper's value equal to A0's).", "",
               "| row | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
     base = rows.get("A0")
     if base:
@@ -271,52 +406,46 @@ def write_docs(args, results):
                 noise = max(data["stats"]["mean"][m][1], base["stats"]["mean"][m][1])
                 cells.append(direction_cell(ours, noise, PAPER[row][i] - PAPER["A0"][i]))
             lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    lines += [""] + findings(results)
     trained_k = {NEIGHBOR_ROWS[row]: data for row, data in rows.items() if row in NEIGHBOR_ROWS}
     if trained_k:
-        lines += ["", "## Neighbour number (RF-F = ORL = k): accuracy", "",
+        lines += ["## Neighbour number (RF-F = ORL = k): accuracy", "",
                   "D0 with both neighbour counts set to k, trained and evaluated like every row above; the paper's "
                   "values (supplementary, REAL275) in brackets.", "",
-                  "| k | " + " | ".join(NEIGHBOR_METRICS) + " |", "|---|" + "---|" * len(NEIGHBOR_METRICS)]
+                  "| k | " + " | ".join(NEIGHBOR_METRICS) + " | trained as |",
+                  "|---|" + "---|" * (len(NEIGHBOR_METRICS) + 1)]
         for k, data in sorted(trained_k.items()):
             cells = [f"{data['stats']['mean'][m][0]:.1f} ± {data['stats']['mean'][m][1]:.1f} "
                      f"({PAPER_NEIGHBORS[k][i]})" for i, m in enumerate(NEIGHBOR_METRICS)]
-            lines.append(f"| {k} | " + " | ".join(cells) + " |")
+            lines.append(f"| {k} | " + " | ".join(cells) + f" | {data.get('same_network_as', f'K{k}')} |")
     if results.get("outliers"):
         lines += ["", "## Outlier robustness", "",
                   "Background points of the detection window mixed into every input cloud at the given ratio "
-                  "(the supplementary's study), evaluation seed 1677483078.", "",
+                  f"(the supplementary's study), evaluation seed {setup['eval_seed']}.", "",
                   "![outlier robustness](images/study_outlier_robustness.png)", "",
-                  "| row | ratio | IoU50 | IoU75 | 5°5cm | 10°5cm | 10°10cm | 5cm |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| row | ratio | " + " | ".join(OUTLIER_METRICS) + " |", "|---|---|" + "---|" * len(OUTLIER_METRICS)]
         for row, curve in results["outliers"].items():
             for ratio, m in curve.items():
                 lines.append(f"| {row} | {float(ratio):.1f} | " + " | ".join(
-                    f"{100 * m[k]:.1f}" for k in ("IoU50", "IoU75", "5°5cm", "10°5cm", "10°10cm", "5cm")) + " |")
+                    f"{100 * m[k]:.1f}" for k in OUTLIER_METRICS) + " |")
     if results.get("neighbors"):
         ks = list(next(iter(results["neighbors"].values())))
         lines += ["", "## Neighbour number (RF-F = ORL = k): inference speed",
                   "Full-size network (1028 points, 9.7 M parameters), hspose inference path, 2 CPU threads, "
-                  "objects per second (median of 3). Accuracy: the K rows above (where they were run).", "",
+                  "objects per second (median of 3). Accuracy: the K rows above.", "",
                   "| batch | " + " | ".join(f"k={k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
         for batch, speeds in results["neighbors"].items():
             lines.append(f"| {batch} | " + " | ".join(f"{speeds[k]:.2f}" for k in ks) + " |")
     lines += ["", "## Wall times (this 2-core machine, shared)", ""]
     lines += [f"- {k}: {v / 60:.1f} min" for k, v in results["wall_s"].items()]
     lines += ["", "## Reproduce", "", "```", "make setup",
-              f".venv/bin/python benchmarks/study_synthetic.py --config configs/{Path(args.config).name} "
-              f"--steps {args.steps} --rows {' '.join(args.rows)}",
+              f".venv/bin/python benchmarks/study_synthetic.py --config configs/{setup['config']} "
+              f"--steps {setup['steps']} --rows {' '.join(setup['rows'])}",
               "```", ""]
-    notes = args.docs.with_suffix(".notes.md")
+    notes = docs.with_suffix(".notes.md")
     if notes.is_file():
         lines += [notes.read_text()]
-    atomic_write_text(args.docs, "\n".join(lines))
-
-
-def results_path_rel(args):
-    try:
-        return str((args.out / "study.json").relative_to(ROOT))
-    except ValueError:
-        return str(args.out / "study.json")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
