@@ -69,7 +69,7 @@ NEIGHBOR_METRICS = ("5°2cm", "5°5cm", "IoU75")
 def direction_cell(ours: float, noise: float, paper: float) -> str:
     """One cell of the direction table: ``=`` same sign as the paper's change, ``≠`` opposite,
     ``·`` where either change is nothing (ours within one standard deviation, or the paper's 0)."""
-    if paper == 0 or ours == 0 or abs(ours) <= noise:
+    if paper == 0 or not abs(ours) > noise:  # "not >": a NaN (no detections scored) is no change either
         return "·"
     return "=" if (ours > 0) == (paper > 0) else "≠"
 
@@ -99,6 +99,15 @@ def trained_as(args, rows):
         key = repr(model_config(config))
         same[row] = first.setdefault(key, row)
     return same
+
+
+def run_setup(args) -> dict:
+    """What the report says about the run: data, budget, rows, evaluation."""
+    config = row_config(args, args.rows[0])
+    return {"config": Path(args.config).name, "steps": args.steps, "rows": args.rows, "data_seed": args.data_seed,
+            "train_frames": args.train_frames, "test_frames": args.test_frames,
+            "frames_per_scene": args.frames_per_scene, "eval_seeds": args.eval_seeds,
+            "num_points": config.data.num_points, "eval_seed": config.eval.seed}
 
 
 def row_config(args, row):
@@ -148,12 +157,17 @@ def main(argv=None):
     parser.add_argument("--neighbors", nargs="+", type=int, default=[3, 5, 10, 20, 30, 40])
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results-synthetic.md")
     parser.add_argument("--docs-only", action="store_true",
-                        help="only regenerate --docs from the JSON beside it (no training or evaluation)")
+                        help="only regenerate --docs (and the JSON beside it) from --out's study.json, or "
+                             "from that JSON where --out has none; no training or evaluation")
     args = parser.parse_args(argv)
     if args.docs_only:
-        data = json.loads(args.docs.with_suffix(".json").read_text())
+        source = args.out / "study.json"
+        source = source if source.is_file() else args.docs.with_suffix(".json")
+        data = json.loads(source.read_text())
+        data.setdefault("setup", run_setup(args))  # a run from before the setup was recorded: these arguments
+        atomic_write_json(args.docs.with_suffix(".json"), data, indent=2, ensure_ascii=False)
         atomic_write_text(args.docs, write_docs(data, args.docs))
-        print(f"wrote {args.docs}")
+        print(f"wrote {args.docs} and {args.docs.with_suffix('.json')} from {source}")
         return
     for row in args.rows:
         row_model(row)  # an unknown row is an error before hours of work
@@ -161,12 +175,7 @@ def main(argv=None):
     results_path = args.out / "study.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results["command"] = " ".join([Path(sys.executable).name, *sys.argv])
-    results["setup"] = {
-        "config": Path(args.config).name, "steps": args.steps, "rows": args.rows, "data_seed": args.data_seed,
-        "train_frames": args.train_frames, "test_frames": args.test_frames,
-        "frames_per_scene": args.frames_per_scene, "eval_seeds": args.eval_seeds,
-        "num_points": row_config(args, args.rows[0]).data.num_points,
-        "eval_seed": row_config(args, args.rows[0]).eval.seed}
+    results["setup"] = run_setup(args)
     results.setdefault("wall_s", {})
 
     def save():
@@ -206,29 +215,27 @@ def main(argv=None):
             results["wall_s"][f"evaluate_{row}"] = time.perf_counter() - start
         save()
 
-    outliers = results.setdefault("outliers", {})
-    for row in args.outlier_rows:
-        if row in outliers or row not in args.rows:
-            continue
-        start = stage(f"outlier sweep {row}: {args.outlier_ratios}")
-        config = row_config(args, row)
-        model = load_model(latest_checkpoint(config.train.out_dir))
-        outliers[row] = {str(r): evaluate_model(model, config, split="real_test", detections=config.eval.detections,
-                                                outlier_ratio=r).__getitem__("metrics").summary()["mean"]
-                         for r in args.outlier_ratios}
-        results["wall_s"][f"outliers_{row}"] = time.perf_counter() - start
-        save()
-    keep_sets = results.setdefault("keep_sets", {})
-    for row in args.outlier_rows:
-        if row in keep_sets or row not in args.rows:
-            continue
-        start = stage(f"fixed pooling keep-sets {row}")
-        config = row_config(args, row)
-        model = load_model(latest_checkpoint(config.train.out_dir))
-        keep_sets[row] = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
-                                        fixed_keep_sets=True)["metrics"].summary()["mean"]
-        results["wall_s"][f"keep_sets_{row}"] = time.perf_counter() - start
-        save()
+    def each_outlier_row(key, label, measure):
+        """``results[key][row] = measure(model, config)`` for the outlier rows not measured yet."""
+        done = results.setdefault(key, {})
+        for row in args.outlier_rows:
+            if row in done or row not in args.rows:
+                continue
+            start = stage(f"{label} {row}")
+            config = row_config(args, row)
+            done[row] = measure(load_model(latest_checkpoint(config.train.out_dir)), config)
+            results["wall_s"][f"{key}_{row}"] = time.perf_counter() - start
+            save()
+        return done
+
+    def score(model, config, **options):
+        return evaluate_model(model, config, split="real_test", detections=config.eval.detections,
+                              **options)["metrics"].summary()["mean"]
+
+    outliers = each_outlier_row("outliers", f"outlier sweep {args.outlier_ratios}", lambda model, config: {
+        str(r): score(model, config, outlier_ratio=r) for r in args.outlier_ratios})
+    each_outlier_row("keep_sets", "fixed pooling keep-sets",
+                     lambda model, config: score(model, config, fixed_keep_sets=True))
     image_dir = args.docs.parent / "images"
     image_dir.mkdir(parents=True, exist_ok=True)
     if outliers:
@@ -262,7 +269,7 @@ def paper_order_pairs(rows, metric):
             pair = (first, second) if paper > 0 or (paper == 0 and ours >= 0) else (second, first)
             if paper == 0:
                 out["paper_tie"].append(pair)
-            elif abs(ours) <= max(s1, s2):
+            elif not abs(ours) > max(s1, s2):  # NaN included
                 out["within_noise"].append(pair)
             else:
                 out["agree" if (ours > 0) == (paper > 0) else "disagree"].append(pair)
@@ -440,7 +447,9 @@ def write_docs(results, docs):
     lines += [f"- {k}: {v / 60:.1f} min" for k, v in results["wall_s"].items()]
     lines += ["", "## Reproduce", "", "```", "make setup",
               f".venv/bin/python benchmarks/study_synthetic.py --config configs/{setup['config']} "
-              f"--steps {setup['steps']} --rows {' '.join(setup['rows'])}",
+              f"--steps {setup['steps']} --rows {' '.join(setup['rows'])} --train-frames {setup['train_frames']} "
+              f"--test-frames {setup['test_frames']} --data-seed {setup['data_seed']} "
+              f"--eval-seeds {setup['eval_seeds']}",
               "```", ""]
     notes = docs.with_suffix(".notes.md")
     if notes.is_file():

@@ -22,6 +22,7 @@ def study():
     (2.0, 0.5, 3.0, "="), (-2.0, 0.5, -1.0, "="), (2.0, 0.5, -3.0, "≠"), (-2.0, 0.5, 1.0, "≠"),
     (2.0, 0.5, 0.0, "·"),   # the paper did not move: never "=" (issue 13)
     (-2.0, 0.5, 0.0, "·"), (0.3, 0.5, 3.0, "·"), (0.0, 0.0, 3.0, "·"), (0.5, 0.5, 3.0, "·"),
+    (float("nan"), 0.5, 3.0, "·"),  # no detection scored: not a direction
 ])
 def test_direction_cell(study, ours, noise, paper, cell):
     assert study.direction_cell(ours, noise, paper) == cell
@@ -74,6 +75,8 @@ def test_paper_order_pairs_counts_agreement_noise_and_ties(study):
     assert pairs["paper_tie"] == []
     ties = study.paper_order_pairs(rows, "IoU25")
     assert ("B0", "A0") in ties["paper_tie"] or ("A0", "B0") in ties["paper_tie"]
+    rows["B1"]["stats"]["mean"]["IoU75"] = (float("nan"), float("nan"))
+    assert ("B1", "A0") in study.paper_order_pairs(rows, "IoU75")["within_noise"]
 
 
 def _results(study):
