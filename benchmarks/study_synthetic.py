@@ -107,13 +107,19 @@ def run_setup(args) -> dict:
     return {"config": Path(args.config).name, "steps": args.steps, "rows": args.rows, "data_seed": args.data_seed,
             "train_frames": args.train_frames, "test_frames": args.test_frames,
             "frames_per_scene": args.frames_per_scene, "eval_seeds": args.eval_seeds,
-            "num_points": config.data.num_points, "eval_seed": config.eval.seed}
+            "num_points": config.data.num_points, "eval_seed": config.eval.seed, "train_seed": config.seed,
+            "replicate_rows": getattr(args, "replicate_rows", [])}
 
 
-def row_config(args, row):
-    return load_config(args.config, [
-        *row_model(row), f"train.steps={args.steps}", f"data.root={args.out / 'data'}",
-        f"train.out_dir={args.out / 'train' / row}", f"eval.detections={args.out / 'data' / 'segmentation_results'}"])
+def row_config(args, row, replicate: int = 0):
+    """The row's experiment config; ``replicate`` > 0 is the same row trained again with the config's
+    training seed + ``replicate`` (same data, budget and evaluation)."""
+    folder = row if not replicate else f"{row}-seed+{replicate}"
+    overrides = [*row_model(row), f"train.steps={args.steps}", f"data.root={args.out / 'data'}",
+                 f"train.out_dir={args.out / 'train' / folder}",
+                 f"eval.detections={args.out / 'data' / 'segmentation_results'}"]
+    config = load_config(args.config, overrides)
+    return load_config(args.config, [*overrides, f"seed={config.seed + replicate}"]) if replicate else config
 
 
 def neighbour_speed(ks, batch, rounds=3):
@@ -153,6 +159,9 @@ def main(argv=None):
                         help="views per tabletop layout (few, so the test split covers every category)")
     parser.add_argument("--eval-seeds", type=int, default=3)
     parser.add_argument("--outlier-rows", nargs="+", default=["A0", "D0"])
+    parser.add_argument("--replicate-rows", nargs="*", default=["A0", "D0"],
+                        help="rows trained a second time with the next training seed, to show how much of a "
+                             "row-to-row difference training noise alone makes")
     parser.add_argument("--outlier-ratios", nargs="+", type=float, default=[0.0, 0.1, 0.2, 0.3, 0.4])
     parser.add_argument("--neighbors", nargs="+", type=int, default=[3, 5, 10, 20, 30, 40])
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results-synthetic.md")
@@ -188,32 +197,39 @@ def main(argv=None):
     results["wall_s"]["data"] = results["wall_s"].get("data") or time.perf_counter() - start
     save()
 
+    def train_and_evaluate(row, config, label):
+        """Train ``config`` to the budget (resuming), then score it with every evaluation seed."""
+        last = latest_checkpoint(config.train.out_dir)
+        if not (last and last.name == f"step_{args.steps:07d}.pt"):
+            start = stage(f"train {label}, {args.steps} steps")
+            train(config, resume=True)
+            results["wall_s"][f"train_{label.split()[0]}"] = time.perf_counter() - start
+        start = stage(f"evaluate {label} with {args.eval_seeds} seeds")
+        model = load_model(latest_checkpoint(config.train.out_dir))
+        summaries, speed = [], None
+        for s in range(args.eval_seeds):
+            run = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
+                                 seed=config.eval.seed + s)
+            summaries.append(run["metrics"].summary())
+            speed = speed or run["speed"]
+        results["wall_s"][f"evaluate_{label.split()[0]}"] = time.perf_counter() - start
+        return {"stats": summarize_seeds(summaries), "speed": speed, "train_seed": config.seed,
+                "parameters": sum(p.numel() for p in model.parameters())}
+
     rows = results.setdefault("rows", {})
     same = trained_as(args, args.rows)
     for row in args.rows:
         if same[row] != row:
             rows[row] = {**rows[same[row]], "same_network_as": same[row]}
-            save()
-            continue
-        config = row_config(args, row)
-        last = latest_checkpoint(config.train.out_dir)
-        if not (last and last.name == f"step_{args.steps:07d}.pt"):
-            start = stage(f"train {row} ({ROW_NAMES[row]}), {args.steps} steps")
-            train(config, resume=True)
-            results["wall_s"][f"train_{row}"] = time.perf_counter() - start
-        if row not in rows:
-            start = stage(f"evaluate {row} ({ROW_NAMES[row]}) with {args.eval_seeds} seeds")
-            model = load_model(latest_checkpoint(config.train.out_dir))
-            summaries, speed = [], None
-            for s in range(args.eval_seeds):
-                run = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
-                                     seed=config.eval.seed + s)
-                summaries.append(run["metrics"].summary())
-                speed = speed or run["speed"]
-            rows[row] = {"stats": summarize_seeds(summaries), "speed": speed,
-                         "parameters": sum(p.numel() for p in model.parameters())}
-            results["wall_s"][f"evaluate_{row}"] = time.perf_counter() - start
+        elif row not in rows:
+            rows[row] = train_and_evaluate(row, row_config(args, row), f"{row} ({ROW_NAMES[row]})")
         save()
+    replicates = results.setdefault("replicates", {})
+    for row in args.replicate_rows:
+        if row not in replicates and row in rows:
+            config = row_config(args, row, replicate=1)
+            replicates[row] = train_and_evaluate(row, config, f"{row}-seed+1 ({ROW_NAMES[row]}, seed {config.seed})")
+            save()
 
     def each_outlier_row(key, label, measure):
         """``results[key][row] = measure(model, config)`` for the outlier rows not measured yet."""
@@ -254,10 +270,11 @@ def main(argv=None):
     print(f"\nwrote {args.docs}, {args.docs.with_suffix('.json')} and {results_path}")
 
 
-def paper_order_pairs(rows, metric):
+def paper_order_pairs(rows, metric, margin: float = 0.0):
     """Every pair of ablation rows on ``metric``: ``agree`` where the pair is ordered as in the paper,
     ``disagree`` where it is reversed, ``within_noise`` where the two rows here differ by no more than
-    the larger standard deviation, ``paper_tie`` where the paper has them equal."""
+    the larger standard deviation (or ``margin``, if larger), ``paper_tie`` where the paper has them
+    equal."""
     index = METRICS.index(metric)
     names = [row for row in PAPER if row in rows and "same_network_as" not in rows[row]]
     out = {"agree": [], "disagree": [], "within_noise": [], "paper_tie": []}
@@ -269,7 +286,7 @@ def paper_order_pairs(rows, metric):
             pair = (first, second) if paper > 0 or (paper == 0 and ours >= 0) else (second, first)
             if paper == 0:
                 out["paper_tie"].append(pair)
-            elif not abs(ours) > max(s1, s2):  # NaN included
+            elif not abs(ours) > max(s1, s2, margin):  # NaN included
                 out["within_noise"].append(pair)
             else:
                 out["agree" if (ours > 0) == (paper > 0) else "disagree"].append(pair)
@@ -282,6 +299,17 @@ def ranking(values):
 
 
 ORDER_METRICS = ("IoU75", "5°2cm", "10°2cm")
+
+
+def training_spread(results):
+    """{"rows": [...], "by_metric": {metric: largest |mean(seed 1) − mean(seed 2)|}} over the rows that
+    were trained twice, or None where none was."""
+    replicates = {row: data for row, data in (results.get("replicates") or {}).items() if row in results["rows"]}
+    if not replicates:
+        return None
+    return {"rows": list(replicates), "by_metric": {
+        metric: max(abs(results["rows"][row]["stats"]["mean"][metric][0] - data["stats"]["mean"][metric][0])
+                    for row, data in replicates.items()) for metric in METRICS}}
 OUTLIER_METRICS = ("IoU50", "IoU75", "5°5cm", "10°5cm", "10°10cm", "5cm")
 
 
@@ -298,22 +326,32 @@ def findings(results):
                      "10°5cm is " + max(ablation.items(), key=lambda kv: kv[1]["stats"]["mean"]["10°5cm"][0])[0] +
                      f" with {max(d['stats']['mean']['10°5cm'][0] for d in ablation.values()):.1f}.")
         lines.append("")
+        spread = training_spread(results)
         lines.append("**The paper's ordering.** Every pair of ablation rows, ordered by the paper's value; a pair "
                      "counts only where its two rows here differ by more than the larger of their standard "
-                     "deviations.")
+                     "deviations (evaluation seeds)"
+                     + (", and, in the last two count columns, by more than the training-seed spread (the largest "
+                        "change of that metric between the two training seeds of " + ", ".join(spread["rows"])
+                        + ")" if spread else "") + ".")
         lines.append("")
-        lines.append("| metric | ordered as in the paper | reversed | within noise here | tied in the paper | "
-                     "here, best first | paper, best first |")
-        lines.append("|---|---:|---:|---:|---:|---|---|")
+        header = "| metric | ordered as in the paper | reversed | within noise here | tied in the paper |"
+        if spread:
+            header += " training-seed spread | as in the paper, beyond it | reversed, beyond it |"
+        lines.append(header + " here, best first | paper, best first |")
+        lines.append("|---|" + "---:|" * (header.count("|") - 2) + "---|---|")
         for metric in ORDER_METRICS:
             pairs = paper_order_pairs(ablation, metric)
             index = METRICS.index(metric)
             ours = {row: data["stats"]["mean"][metric][0] for row, data in ablation.items()}
             paper = {row: PAPER[row][index] for row in ablation}
             reversed_pairs = ", ".join(f"{a} > {b}" for a, b in pairs["disagree"]) or "none"
-            lines.append(f"| {metric} | {len(pairs['agree'])} | {len(pairs['disagree'])} ({reversed_pairs}) | "
-                         f"{len(pairs['within_noise'])} | {len(pairs['paper_tie'])} | {ranking(ours)} | "
-                         f"{ranking(paper)} |")
+            cells = (f"| {metric} | {len(pairs['agree'])} | {len(pairs['disagree'])} ({reversed_pairs}) | "
+                     f"{len(pairs['within_noise'])} | {len(pairs['paper_tie'])} |")
+            if spread:
+                beyond = paper_order_pairs(ablation, metric, margin=spread["by_metric"][metric])
+                cells += (f" {spread['by_metric'][metric]:.1f} | {len(beyond['agree'])} | "
+                          f"{len(beyond['disagree'])} |")
+            lines.append(cells + f" {ranking(ours)} | {ranking(paper)} |")
         lines.append("")
     outliers = results.get("outliers") or {}
     if len(outliers) >= 2:
@@ -380,7 +418,7 @@ def write_docs(results, docs):
         f"32/32/64/64/128, heads 128/64/64), {setup['num_points']} points per cloud, the same {setup['steps']} "
         "steps of batch 8 for every row (same steps, not same wall time), the config's recipe (see its "
         "comments), the official augmentation, no dropout, BatchNorm statistics recomputed at the end "
-        "(precise BN), training seed 1677330429, 2 CPU threads. A row with the same network as an earlier "
+        f"(precise BN), training seed {setup['train_seed']}, 2 CPU threads. A row with the same network as an earlier "
         "one (K10 is D0, K20 is E0) is that row's training, not a second run.",
         f"- Evaluation: NOCS metric (legacy IoU, as papers report), mean ± std over {setup['eval_seeds']} "
         "evaluation seeds (point sampling and pooling keep-sets), AP in percent.",
@@ -413,6 +451,16 @@ def write_docs(results, docs):
                 noise = max(data["stats"]["mean"][m][1], base["stats"]["mean"][m][1])
                 cells.append(direction_cell(ours, noise, PAPER[row][i] - PAPER["A0"][i]))
             lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    replicates = {row: data for row, data in (results.get("replicates") or {}).items() if row in rows}
+    if replicates:
+        lines += ["", "### Training-seed check",
+                  "The same rows trained again with the next training seed (same data, budget and evaluation "
+                  f"seeds): how much a row moves from training noise alone. First training seed "
+                  f"{setup.get('train_seed', '')} (the rows above).", "",
+                  "| row | training seed | " + " | ".join(METRICS) + " |", "|---|---|" + "---|" * len(METRICS)]
+        for row, data in replicates.items():
+            lines.append(f"| {row} | {setup['train_seed']} | {fmt(rows[row]['stats'])} |")
+            lines.append(f"| {row} | {data['train_seed']} | {fmt(data['stats'])} |")
     lines += [""] + findings(results)
     trained_k = {NEIGHBOR_ROWS[row]: data for row, data in rows.items() if row in NEIGHBOR_ROWS}
     if trained_k:
@@ -445,6 +493,7 @@ def write_docs(results, docs):
             lines.append(f"| {batch} | " + " | ".join(f"{speeds[k]:.2f}" for k in ks) + " |")
     lines += ["", "## Wall times (this 2-core machine, shared)", ""]
     lines += [f"- {k}: {v / 60:.1f} min" for k, v in results["wall_s"].items()]
+    lines += [f"- total: {sum(results['wall_s'].values()) / 60:.1f} min"]
     lines += ["", "## Reproduce", "", "```", "make setup",
               f".venv/bin/python benchmarks/study_synthetic.py --config configs/{setup['config']} "
               f"--steps {setup['steps']} --rows {' '.join(setup['rows'])} --train-frames {setup['train_frames']} "

@@ -117,3 +117,17 @@ def test_hand_written_notes_carry_no_measured_numbers(study):
     """Measured numbers live in the JSON and the generated part; the notes only interpret them."""
     notes = (study.ROOT / "docs" / "results-synthetic.notes.md").read_text()
     assert re.findall(r"\d+\.\d+|\d+ ?%|± ?\d", notes) == []
+
+
+def test_training_seed_spread_widens_the_noise_margin(study):
+    results = _results(study)
+    results["replicates"] = {"A0": _row(study, 33.0, **{"10°5cm": 25.0, "5°5cm": 9.0})}  # IoU75 30 → 33
+    spread = study.training_spread(results)
+    assert spread["rows"] == ["A0"] and spread["by_metric"]["IoU75"] == 3.0 and spread["by_metric"]["IoU25"] == 0.0
+    # D0 34 vs A0 30 on IoU75: beyond the evaluation std (0.5) and the training spread (3.0)...
+    assert study.paper_order_pairs(results["rows"], "IoU75", margin=3.0)["agree"] == [("D0", "A0")]
+    # ...but not beyond a spread of 5.
+    assert study.paper_order_pairs(results["rows"], "IoU75", margin=5.0)["within_noise"] == [("D0", "A0")]
+    text = "\n".join(study.findings(results))
+    assert "| IoU75 | 1 | 0 (none) | 0 | 0 | 3.0 | 1 | 0 |" in text
+    assert study.training_spread(_results(study)) is None
