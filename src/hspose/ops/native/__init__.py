@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["available", "supports", "response_forward", "response_backward", "gather_max_forward",
+__all__ = ["available", "supports", "disabled", "response_forward", "response_backward", "gather_max_forward",
            "gather_max_backward", "gather_add_", "add_rows_", "knn_select", "knn_select_points", "check_index",
            "cache_dir"]
 
