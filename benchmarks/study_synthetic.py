@@ -197,13 +197,14 @@ def main(argv=None):
     results["wall_s"]["data"] = results["wall_s"].get("data") or time.perf_counter() - start
     save()
 
-    def train_and_evaluate(row, config, label):
-        """Train ``config`` to the budget (resuming), then score it with every evaluation seed."""
+    def train_and_evaluate(config, key, label):
+        """Train ``config`` to the budget (resuming), then score it with every evaluation seed; wall times
+        under ``train_<key>`` and ``evaluate_<key>``."""
         last = latest_checkpoint(config.train.out_dir)
         if not (last and last.name == f"step_{args.steps:07d}.pt"):
             start = stage(f"train {label}, {args.steps} steps")
             train(config, resume=True)
-            results["wall_s"][f"train_{label.split()[0]}"] = time.perf_counter() - start
+            results["wall_s"][f"train_{key}"] = time.perf_counter() - start
         start = stage(f"evaluate {label} with {args.eval_seeds} seeds")
         model = load_model(latest_checkpoint(config.train.out_dir))
         summaries, speed = [], None
@@ -212,7 +213,7 @@ def main(argv=None):
                                  seed=config.eval.seed + s)
             summaries.append(run["metrics"].summary())
             speed = speed or run["speed"]
-        results["wall_s"][f"evaluate_{label.split()[0]}"] = time.perf_counter() - start
+        results["wall_s"][f"evaluate_{key}"] = time.perf_counter() - start
         return {"stats": summarize_seeds(summaries), "speed": speed, "train_seed": config.seed,
                 "parameters": sum(p.numel() for p in model.parameters())}
 
@@ -222,13 +223,14 @@ def main(argv=None):
         if same[row] != row:
             rows[row] = {**rows[same[row]], "same_network_as": same[row]}
         elif row not in rows:
-            rows[row] = train_and_evaluate(row, row_config(args, row), f"{row} ({ROW_NAMES[row]})")
+            rows[row] = train_and_evaluate(row_config(args, row), row, f"{row} ({ROW_NAMES[row]})")
         save()
     replicates = results.setdefault("replicates", {})
     for row in args.replicate_rows:
         if row not in replicates and row in rows:
             config = row_config(args, row, replicate=1)
-            replicates[row] = train_and_evaluate(row, config, f"{row}-seed+1 ({ROW_NAMES[row]}, seed {config.seed})")
+            replicates[row] = train_and_evaluate(config, f"{row}-seed+1",
+                                                 f"{row}-seed+1 ({ROW_NAMES[row]}, seed {config.seed})")
             save()
 
     def each_outlier_row(key, label, measure):
@@ -319,12 +321,14 @@ def findings(results):
     ablation = {row: data for row, data in rows.items() if row in PAPER}
     lines = ["## Findings (generated from the JSON)", ""]
     if ablation:
-        floor = {m: min(ablation.items(), key=lambda kv: kv[1]["stats"]["mean"][m][0]) for m in ("10°5cm", "5°5cm")}
-        lines.append("**Orientation.** The lowest row on 10°5cm is "
-                     f"{floor['10°5cm'][0]} with {floor['10°5cm'][1]['stats']['mean']['10°5cm'][0]:.1f}, and on 5°5cm "
-                     f"{floor['5°5cm'][0]} with {floor['5°5cm'][1]['stats']['mean']['5°5cm'][0]:.1f}; the highest on "
-                     "10°5cm is " + max(ablation.items(), key=lambda kv: kv[1]["stats"]["mean"]["10°5cm"][0])[0] +
-                     f" with {max(d['stats']['mean']['10°5cm'][0] for d in ablation.values()):.1f}.")
+        def means(metric):
+            return {row: data["stats"]["mean"][metric][0] for row, data in ablation.items()}
+
+        low, low5, high = (min(means("10°5cm").items(), key=lambda kv: kv[1]),
+                           min(means("5°5cm").items(), key=lambda kv: kv[1]),
+                           max(means("10°5cm").items(), key=lambda kv: kv[1]))
+        lines.append(f"**Orientation.** The lowest row on 10°5cm is {low[0]} with {low[1]:.1f}, and on 5°5cm "
+                     f"{low5[0]} with {low5[1]:.1f}; the highest on 10°5cm is {high[0]} with {high[1]:.1f}.")
         lines.append("")
         spread = training_spread(results)
         lines.append("**The paper's ordering.** Every pair of ablation rows, ordered by the paper's value; a pair "
@@ -342,7 +346,7 @@ def findings(results):
         for metric in ORDER_METRICS:
             pairs = paper_order_pairs(ablation, metric)
             index = METRICS.index(metric)
-            ours = {row: data["stats"]["mean"][metric][0] for row, data in ablation.items()}
+            ours = means(metric)
             paper = {row: PAPER[row][index] for row in ablation}
             reversed_pairs = ", ".join(f"{a} > {b}" for a, b in pairs["disagree"]) or "none"
             cells = (f"| {metric} | {len(pairs['agree'])} | {len(pairs['disagree'])} ({reversed_pairs}) | "
