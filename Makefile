@@ -2,8 +2,15 @@
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-# The local CPU wheel by default; set TORCH_SPEC for another build, e.g. TORCH_SPEC='torch==2.13.0+cu128'.
+# The torch requirement of the first install step; e.g. TORCH_SPEC='torch==2.13.0+cu128' for one build.
 TORCH_SPEC ?= torch==2.13.0
+# Where that step looks for torch (empty: pip's configured index; on Linux, PyPI serves the CUDA build):
+#   TORCH_INDEX=https://download.pytorch.org/whl/cpu     the CPU build      (passed as --index-url)
+#   TORCH_INDEX=https://download.pytorch.org/whl/cu128   a CUDA 12.8 build  (passed as --index-url)
+#   TORCH_EXTRA_INDEX=URL                                 searched as well as pip's index (--extra-index-url)
+TORCH_INDEX ?=
+TORCH_EXTRA_INDEX ?=
+TORCH_INDEX_ARGS := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(if $(TORCH_EXTRA_INDEX),--extra-index-url $(TORCH_EXTRA_INDEX))
 # libgomp's spin-waiting makes 2-thread forwards up to 10x slower on shared cores.
 export OMP_WAIT_POLICY ?= PASSIVE
 DEMO_DIR ?= runs/demo
@@ -13,7 +20,7 @@ DEMO_DIR ?= runs/demo
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q $(TORCH_INDEX_ARGS) "$(TORCH_SPEC)"
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 

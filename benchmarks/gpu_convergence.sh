@@ -6,7 +6,7 @@
 #
 #   bash benchmarks/gpu_convergence.sh            # from the repository root, with .venv set up
 #
-# Status: prepared, NOT yet run (no GPU was available in the session that wrote it).
+# Status: prepared, NOT yet run on a GPU.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}

@@ -7,7 +7,7 @@ dropout off, 256 points, batch 8, lr 1e-3; any config key can be overridden (``o
 0.99]``, ``optim.gradient_centralization=false``). Every STEPS/10 steps it prints the median y-axis
 and x-axis errors (x: objects with a defined x axis) of the batch in eval mode after recomputing
 the BatchNorm statistics on the batch, with pooling keep-sets never used in training. Numbers in
-README "The demo: orientation learned" come from
+docs/demo.md ("Why the short recipe departs from the official one") come from
 
     python benchmarks/single_batch_fit.py runs/data20 400
     python benchmarks/single_batch_fit.py runs/data20 400 "optim.betas=[0.95, 0.99]" optim.gradient_centralization=false

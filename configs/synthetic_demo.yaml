@@ -16,10 +16,10 @@
 # - data.num_points 512 (paper 1028): half the cost per step; head_dropout 0 (no over-fitting at
 #   this budget); precise BN over 20 batches (the running statistics otherwise lag the weights).
 # - train.steps 1900 (was 1500): what the budget affords since the native CPU kernels
-#   (src/hspose/ops/native; the lead measured ~0.42 s per step on a quiet machine): fresh-clone `make setup` 77 s,
+#   (src/hspose/ops/native; ~0.42 s per step measured on a quiet 2-core machine): fresh-clone `make setup` 77 s,
 #   synth ~31 s, prepare ~40 s, evaluation ~25 s leave ~17 min for training within 20 min minus a
 #   1.5-min margin; 1900 steps x 0.42 s + curve validation, precise BN and checkpoints ~14 min
-#   (README "The demo: orientation learned" has the measured breakdown).
+#   (docs/demo.md has the measured breakdown).
 # Chosen on the validation split (`hspose demo --validate`: trained without every 5th training
 # scene, scored on those scenes' 365 objects; the test frames are never scored there), both at 1900
 # steps:

@@ -6,8 +6,8 @@ tens to hundreds of MB (the heads' (B·N, 1024) activations, the float64 Gram bl
 neighbour search), so each call page-faults all of them in again, and the kernel zeroes every page.
 Raising the mmap and trim thresholds makes those blocks come from the heap and stay there. The
 benchmarks print hspose with and without it (benchmarks/bench_inference.py, bench_train.py; the
-README's Speed tables: D0 batch-32 inference 7.15x against 5.72x, the D0 training step 4.92x
-against 4.51x of the official code).
+speed tables in docs/performance.md: against the re-implementation of the official code, D0
+batch-32 inference 7.15x with it and 5.72x without, the D0 training step 4.92x and 4.51x).
 
 The cost is that the process keeps its peak heap mapped after the peak has passed. hspose's entry
 points (the CLI, ``train``, ``PoseEstimator``) call :func:`retain_freed_memory`; set

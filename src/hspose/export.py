@@ -129,7 +129,7 @@ def default_tolerance(config) -> float:
     (:func:`hspose.ops.graph.cloud_centroid`) and rank float64 distances with an index tie-break
     (``hspose.ops.knn``), so they pick the same neighbours — feature space (RF-F) and clouds from
     quantised depth with exact duplicates included. ``benchmarks/bench_onnx.py`` measures the worst
-    differences per preset and cloud type (the README has its numbers); they are far below this
+    differences per preset and cloud type (docs/export.md has its numbers); they are far below this
     tolerance. ``config`` is kept for callers that want a per-preset rule.
     """
     return 1e-4

@@ -1,4 +1,4 @@
-"""compute_nocs_map reproduces the reference NOCS code on the stored vectors (README tolerances)."""
+"""compute_nocs_map reproduces the reference NOCS code on the stored vectors (tolerances in docs/parity.md)."""
 
 import json
 import re

@@ -1,4 +1,4 @@
-"""The README's Reliability table, one test per row: bad inputs and faults of predict, evaluate-results
+"""The table of docs/reliability.md, one test per row: bad inputs and faults of predict, evaluate-results
 and export, and what each gets (a one-line error with exit code 2, a reported skip, or a partial run)."""
 
 import errno

@@ -11,7 +11,7 @@ from parity_data import PRESET_OF_CONFIG, all_cases, load_case, recorded_neighbo
 
 OUTPUTS = ["axis_y", "axis_x", "conf_y", "conf_x", "translation", "size_residual", "size", "rotation"]
 AUX = {"recon": "recon", "face_normal": "face_normal", "face_dis": "face_distance", "face_f": "face_confidence"}
-# Differences observed when only the kNN is recomputed (the README's "free" column), with margin.
+# Differences observed when only the kNN is recomputed (the "free" tolerances of docs/parity.md), with margin.
 FREE_TOLERANCE = {"axis_y": 3e-2, "axis_x": 3e-2, "conf_y": 3e-2, "conf_x": 3e-2, "rotation": 3e-2,
                   "translation": 1e-1, "size_residual": 1e-1, "size": 1e-1}
 

@@ -319,7 +319,7 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
         f"A narrow HS-Pose ({config.model}) trained for {config.train.steps} steps of batch "
         f"{config.train.batch_size} on {train_frames} synthetic frames, evaluated on {test_frames} held-out frames "
         "with the generator's imperfect detections. It demonstrates the pipeline; paper-level accuracy needs the "
-        "real data and the full schedule (README: Training on REAL275).")
+        "real data and the full schedule (README: 'Reproduce the paper').")
     report = write_report(eval_dir, result["metrics"], result["box_metrics"], title="hspose demo (synthetic data)",
                           extra_sections=sections, speed=result["speed"])
     print(format_table(result["metrics"], result["box_metrics"], per_category=False))
