@@ -6,7 +6,7 @@ symmetric objects, 10% missed GT, duplicates, false positives, class confusions,
 R|t predictions, like the ``noisy`` reference case) and times, with HS-Pose thresholds,
 
 * ``compute_nocs_map`` (vectorised) on the full set and on a subset, and
-* ``slow_reference_map`` below: the reference algorithm (nocs.md §2) written the obvious way,
+* ``slow_reference_map`` below: the reference algorithm (docs/design.md §12) written the obvious way,
   one Python loop per image, category, threshold, prediction and GT.
 
 The slow version takes minutes on the full set, so by default it runs on a subset of frames
@@ -122,7 +122,7 @@ def _unit(rng):
     return v / np.linalg.norm(v)
 
 
-# --- the slow, obviously-correct reference (nocs.md §2, one loop per everything) ---------------
+# --- the slow, obviously-correct reference (docs/design.md §12, one loop per everything) ---------------
 
 
 def _corners(rt, scales):

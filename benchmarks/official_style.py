@@ -1,6 +1,6 @@
 """A literal re-implementation of the official forward (inference and training), as the speed baseline.
 
-It follows ../design/network.md §1 and §5 operation by operation, with the official cost
+It follows docs/design.md §1 and §5 operation by operation, with the official cost
 structure: every kNN recomputed where the official code recomputes it (14 searches), the full
 (B, N, k, S·C) tensors materialised, all heads run at full resolution on the 1286-channel
 feature, and BatchNorm on (B, C, N) transposes. Gradient mode is the caller's: the benchmarks run

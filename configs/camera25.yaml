@@ -1,5 +1,5 @@
 # CAMERA25: synthetic CAMERA train split only, evaluated on CAMERA val with its detections.
-# The CAMERA mean-size table (network.md §3.2); the paper trains 300 epochs on CAMERA25.
+# The CAMERA mean-size table (docs/design.md §3.2); the paper trains 300 epochs on CAMERA25.
 name: camera25_D0
 seed: 1677330429
 model: {preset: D0, mean_size_source: camera}

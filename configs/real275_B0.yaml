@@ -1,4 +1,4 @@
-# REAL275, paper ablation row B0, with the official training recipe (network.md §4):
+# REAL275, paper ablation row B0, with the official training recipe (docs/design.md §4):
 # REAL275 train only, batch 16 × 1500 steps × 150 "epochs" = 225k iterations, Ranger lr 1e-4,
 # 1000-step warm-up, flat, cosine over the last 28 %, gradient clipping at 5.
 # Several GPUs: torchrun --nproc_per_node=N -m hspose.cli train configs/real275_B0.yaml

@@ -1,8 +1,8 @@
 """Deterministic synthetic weights in the official HS-Pose / GPV-Pose state-dict format.
 
-Our implementation of the team's parity weight recipe (its specification is the docstring of
-``make_official_state_dict.py`` in the parity folder): one CPU generator, keys visited in the
-official order, one draw per key, the distribution chosen from the key's role. The checksums in
+The weight recipe the recorded parity vectors were made with (tests/data_files/README.md): one CPU
+generator, keys visited in the official order, one draw per key, the distribution chosen from the
+key's role. The checksums in
 ``official_keys.json`` prove the draws match the ones the parity vectors were made with.
 """
 

@@ -93,7 +93,7 @@ def test_legacy_iou_matches_slow_loop_on_random_pairs():
 
 
 def test_shifted_boxes_legacy_bug_vs_true_iou():
-    # nocs.md §2.3: two equal boxes 50 cm apart do not overlap, yet the legacy "IoU" is large.
+    # docs/design.md §12.3: two equal boxes 50 cm apart do not overlap, yet the legacy "IoU" is large.
     s = np.array([SIZES[3]])
     a, b = rt()[None], rt(translation=(0.5, 0.0, 0.7))[None]
     no = np.array([False])
@@ -191,7 +191,7 @@ def test_perfect_predictions_score_one_except_strict_iou_one():
         for iou in ("nocs", "box"):
             m = compute_nocs_map(frames, iou=iou)
             assert (m.iou_ap[:, :-1] == 1).all() and (m.iou_ap[:, -1] == 0).all()
-            # The 0° row is numerically fragile for random rotations (nocs.md §2.10.3); exact for I.
+            # The 0° row is numerically fragile for random rotations (docs/design.md §12.10, item 3); exact for I.
             rows = slice(None) if identity else slice(1, None)
             assert np.allclose(m.pose_ap[:, rows], 1.0)
 

@@ -118,7 +118,7 @@ def test_official_offset_sign_differs_only_for_negative_intercepts():
 
 
 def test_masked_out_faces_do_not_influence_the_vote_terms():
-    """Official §7.9: a masked-out face's ill-conditioned fit must not poison the batch."""
+    """docs/design.md §7.6: a masked-out face's ill-conditioned fit must not poison the batch."""
     target = make_sample([0, 2, 5], num_points=60, seed=4)  # bottle: x, z masked; mug: x masked
     output = perfect_output(target)
 

@@ -1,4 +1,4 @@
-"""Batched, seeded training augmentation on a ``PoseSample`` batch (network.md §3.3), outside the model.
+"""Batched, seeded training augmentation on a ``PoseSample`` batch (docs/design.md §3.3), outside the model.
 
 Steps, in order, each with its own per-sample Bernoulli draw: box scaling (p 0.3), rotation /
 translation perturbation (p 0.3), box-cage deformation of bowls and mugs (p 0.3), outward point
@@ -7,8 +7,8 @@ or not a step applies, so the stream of random numbers does not depend on the da
 
 Every geometric step keeps the labels consistent with the points: the object-frame coordinates
 ``Rᵀ(P − t)`` of the points and ``model_points`` transform the same way, and sizes are recomputed
-from the transformed model points (the fix of network.md §7 bug 1). Only the point stretch leaves
-the labels unchanged, by design (§7 item 16).
+from the transformed model points (the fix of docs/design.md §7.1). Only the point stretch leaves
+the labels unchanged, by design (docs/design.md §7.9).
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def deform_box_cage(sample: PoseSample, up: Tensor, down: Tensor, apply: Tensor)
 
     x and z of the metric object-frame points are scaled by a factor linear in y; the model points
     get the same metric deformation and the new size is their extent (the official code mixed the
-    NOCS-unit model with the metric height, network.md §7 bug 1).
+    NOCS-unit model with the metric height, docs/design.md §7.1).
     """
     model = sample.model_points
     if model.shape[1] == 0:

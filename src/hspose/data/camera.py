@@ -128,7 +128,7 @@ def load_depth_input(path, what: str = "depth image") -> np.ndarray:
       integer (``I``) within 0..65535: returned as uint16;
     * single-channel float (``F``, e.g. a float TIFF): returned as float32 (NaN = no depth);
     * 8-bit three/four-channel images only when they are a plausible NOCS CAMERA encoding
-      (design/nocs.md §1.2: depth = 256·G + R, 32001 = no depth): every decoded value at most
+      (docs/design.md §10.2: depth = 256·G + R, 32001 = no depth): every decoded value at most
       32001, and not a grey image stored as RGB. A colour photo has green values above 125 almost
       everywhere and a NOCS mask PNG has 255 backgrounds, so both are refused.
 

@@ -1,6 +1,6 @@
-"""Training datasets over the preprocessed NOCS layout (nocs.md §1.1), and the index rule.
+"""Training datasets over the preprocessed NOCS layout (docs/design.md §10.1), and the index rule.
 
-Training samples follow network.md §3.2. Every sample is a pure function of (dataset seed, index):
+Training samples follow docs/design.md §3.2. Every sample is a pure function of (dataset seed, index):
 ``index`` encodes an item of the honest (frame, instance) index and a draw number,
 ``item = index % len(dataset)``, ``draw = index // len(dataset)``, and all randomness comes from
 ``np.random.default_rng([seed, item, draw])``. Samplers (:mod:`hspose.data.samplers`) emit such

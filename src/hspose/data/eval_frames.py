@@ -1,7 +1,7 @@
 """Evaluation frames: every detection of a test frame, preprocessed, beside its ground truth.
 
 Detections come from DualPoseNet-style pickles or from the GT masks; GT fields from the
-detection file when it has them, else from the frame's label (nocs.md §1.1).
+detection file when it has them, else from the frame's label (docs/design.md §10.1).
 """
 
 from __future__ import annotations

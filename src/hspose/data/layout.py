@@ -1,4 +1,4 @@
-"""Where every file of a NOCS dataset root lives (nocs.md §1.1): names and checks, no I/O beyond ``stat``.
+"""Where every file of a NOCS dataset root lives (docs/design.md §10.1): names and checks, no I/O beyond ``stat``.
 
 Shared by the readers (the datasets, the index) and by ``prepare``, so that a path convention is
 written once. A frame is named by its source (``"CAMERA"`` or ``"Real"``) and its list entry

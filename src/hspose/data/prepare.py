@@ -1,6 +1,6 @@
 """``hspose prepare``: the raw NOCS downloads (or the synthetic tree) → the SPD-style preprocessed files.
 
-Stages (nocs.md §3): model-point pickles and ``mug_meta.pkl``; one ``<prefix>_label.pkl`` per
+Stages (docs/design.md §11): model-point pickles and ``mug_meta.pkl``; one ``<prefix>_label.pkl`` per
 frame (seeded RANSAC–Umeyama for CAMERA train, PnP for Real train, NOCS GT pickles for the test
 splits; mugs re-labelled to the re-centred frame); the ``*_list_all.txt`` and filtered
 ``*_list.txt`` files; ``prepare_manifest.json`` with every dropped frame, instance and model and

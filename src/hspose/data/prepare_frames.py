@@ -1,4 +1,4 @@
-"""``prepare``'s frame stage: one raw NOCS frame → its ``_label.pkl`` (nocs.md §3).
+"""``prepare``'s frame stage: one raw NOCS frame → its ``_label.pkl`` (docs/design.md §11).
 
 The steps of :func:`process_frame`, one function each: read the images and meta, select the
 instances (class, model, box, depth pixels), fit each pose (:mod:`hspose.data.prepare_poses`),

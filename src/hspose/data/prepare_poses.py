@@ -1,4 +1,4 @@
-"""The three ways ``prepare`` finds an instance's pose (nocs.md §3): RANSAC similarity to depth
+"""The three ways ``prepare`` finds an instance's pose (docs/design.md §11): RANSAC similarity to depth
 (CAMERA train), PnP of the coordinate map refined with depth (Real train), and matching the NOCS
 ground truth (the test splits). Each returns (scale, R, T) in the original NOCS frame or raises
 ``ValueError`` naming the frame and instance; mug re-centring happens afterwards.

@@ -3,7 +3,7 @@
 Per frame: all detections form one batch; point sampling and pooling keep-sets are drawn from
 ``hspose.seeding`` (pure functions of the evaluation seed and the frame index), so a frame's
 poses do not depend on the frames before it. A detection with too few points is reported and
-left out; its frame still counts (the official evaluation drops the whole frame, §7 bug 3).
+left out; its frame still counts (the official evaluation drops the whole frame, docs/design.md §7.3).
 """
 
 from __future__ import annotations

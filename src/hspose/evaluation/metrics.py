@@ -1,6 +1,6 @@
 """The NOCS mAP metric (``compute_degree_cm_mAP`` of the reference code), vectorised.
 
-Algorithm and quirks: ``docs``/design notes, nocs.md §2. In short, per image and category the
+Algorithm and quirks: docs/design.md §12. In short, per image and category the
 predictions (score-descending) are greedily matched to GT by 3D IoU (> t, strict) for every IoU
 threshold at once; the pairs matched at IoU > 0.1 are then re-matched by pose error for every
 (degree, shift) pair at once (≤, inclusive); AP is the all-point VOC AP over all images, and

@@ -1,4 +1,4 @@
-"""A linear layer over a list of feature parts, each at its own resolution (network.md §9).
+"""A linear layer over a list of feature parts, each at its own resolution (docs/design.md §9).
 
 Every head of HS-Pose starts with a linear layer on a concatenation whose parts live at different
 resolutions: per-point features, features of pooled points copied to their nearest input points

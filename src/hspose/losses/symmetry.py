@@ -53,7 +53,7 @@ def point_matching_loss(
 ) -> Tensor:
     """Mean |R̂ᵀ(p − T̂) − Rᵀ(p − t)| over B×N×3.
 
-    R̂ is assembled from the two axes as at inference (§5 of the network notes) with the
+    R̂ is assembled from the two axes as at inference (docs/design.md §5) with the
     confidences *detached*, so this term trains the axes and the translation only. For
     y-symmetric samples the ground-truth x axis with confidence 1e-5 stands in for the predicted
     one: the predicted y axis is kept and the free rotation about it is taken from the GT.

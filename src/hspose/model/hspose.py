@@ -35,7 +35,7 @@ class HSPoseConfig:
     num_categories: int = NUM_CATEGORIES
     encoder_channels: tuple[int, int, int, int, int] = (128, 128, 256, 256, 512)
     num_supports: int = 7
-    # HS-Pose averages over the 3D-GC supports; 3D-GCN / GPV-Pose (row A0) sum (network.md §1.2).
+    # HS-Pose averages over the 3D-GC supports; 3D-GCN / GPV-Pose (row A0) sum (docs/design.md §1.2).
     support_reduction: str = "mean"
     ste: bool = True
     receptive_field: str = "feature"      # "feature" = RF-F, "position" = RF-P
