@@ -44,7 +44,7 @@ import torch
 
 __all__ = ["OFFICIAL_REPOSITORY", "OFFICIAL_COMMIT", "REQUIRED_FILES", "OfficialHSPose", "load_official",
            "check_checkout", "official_fingerprint", "record_keep_sets", "synthetic_official_weights",
-           "symmetry_flags", "official_training_batch", "WEIGHTS_SEED"]
+           "symmetry_flags", "official_training_batch", "WEIGHTS_SEED", "shared_neighbour_search"]
 
 OFFICIAL_REPOSITORY = "Lynne-Zheng-Linfang/HS-Pose"
 OFFICIAL_COMMIT = "8bfc2ff"
@@ -183,6 +183,28 @@ def record_keep_sets():
         torch.randperm = original
 
 
+@contextlib.contextmanager
+def shared_neighbour_search():
+    """Within the block the official layers take their neighbours from hspose's search.
+
+    The official code ranks kNN distances in float32 (``torch.topk`` over ``-2·x·yᵀ + |x|² + |y|²``),
+    so near-tied feature-space neighbours can come out in another order than hspose's ranking gives,
+    and one flipped neighbour moves the per-point outputs of every later layer. Comparing the two
+    with the same neighbour sets isolates the rest of the computation; comparing them without
+    (outside this block) shows what the tie-breaks alone change. Timed calls never run inside.
+    """
+    from hspose.ops.knn import knn_indices, nearest_index
+
+    gcn3d = sys.modules["network.fs_net_repo.gcn3d"]
+    originals = gcn3d.get_neighbor_index, gcn3d.get_nearest_index
+    gcn3d.get_neighbor_index = lambda vertices, neighbor_num: knn_indices(vertices, neighbor_num)
+    gcn3d.get_nearest_index = lambda target, source: nearest_index(target, source).unsqueeze(-1)
+    try:
+        yield
+    finally:
+        gcn3d.get_neighbor_index, gcn3d.get_nearest_index = originals
+
+
 class OfficialHSPose:
     """The official network of one preset, built by its own code, in inference or training form."""
 
@@ -278,7 +300,7 @@ def official_training_batch(sample, generator: torch.Generator) -> dict:
     0.8-1.2, shifts up to 50 mm, rotations up to 15 degrees per axis).
     """
     b = sample.points.shape[0]
-    device = sample.points.device
+    like = sample.points  # dtype and device of every draw
     nocs_scale = sample.size.norm(dim=-1)
     angles = (torch.rand(b, 3, generator=generator) * 30 - 15).deg2rad()
     cx, cy, cz = angles.cos().unbind(-1)
@@ -289,8 +311,8 @@ def official_training_batch(sample, generator: torch.Generator) -> dict:
     rz = torch.stack([cz, -sz, zero, sz, cz, zero, zero, zero, one], -1).view(b, 3, 3)
     return dict(PC=sample.points, obj_id=sample.category, gt_R=sample.rotation, gt_t=sample.translation,
                 gt_s=sample.size - sample.mean_size, mean_shape=sample.mean_size, sym=sample.symmetry,
-                aug_bb=(torch.rand(b, 3, generator=generator) * 0.4 + 0.8).to(device),
-                aug_rt_t=((torch.rand(b, 3, generator=generator) * 2 - 1) * 0.05).to(device),
-                aug_rt_r=(rz @ ry @ rx).to(device),
+                aug_bb=(torch.rand(b, 3, generator=generator) * 0.4 + 0.8).to(like),
+                aug_rt_t=((torch.rand(b, 3, generator=generator) * 2 - 1) * 0.05).to(like),
+                aug_rt_r=(rz @ ry @ rx).to(like),
                 model_point=sample.model_points / nocs_scale.view(-1, 1, 1),
                 nocs_scale=nocs_scale)
