@@ -1,10 +1,10 @@
-"""Shared timing, peak-memory, FLOP and GEMM-peak helpers of bench_train.py and bench_inference.py.
+"""Shared timing, peak-memory, FLOP, GEMM-peak and machine helpers of the speed benchmarks.
 
-Each implementation is timed in its own interpreter (:class:`Worker`), set up as its own users run
-it: the official code with the C library's allocator defaults, hspose with the heap retention its
-entry points apply (hspose.allocator), and hspose once more with the defaults, for comparison. The
-parent steps the workers in turn (A, B, C, A, B, C, …), so only one computes at a time and each
-sees the same machine load.
+Each implementation is timed in its own interpreter (:class:`Worker`), once per allocator setting
+(the C library's defaults, and the heap retention of ``hspose.allocator``), so that both
+implementations are compared under the same setting. The parent steps the workers in turn
+(A, B, C, A, B, C, …), so only one computes at a time and each sees the same machine load; between
+rounds it measures the GEMM peak, so that every figure has the machine's speed at that time beside it.
 
 Timings are the median of interleaved rounds, synchronised on a GPU; only ratios from one run mean
 anything on a shared machine. Peak memory on the CPU is the
@@ -14,6 +14,8 @@ call; on a GPU it is ``torch.cuda.max_memory_allocated`` above the allocation be
 
 from __future__ import annotations
 
+import os
+import platform
 import statistics
 import subprocess
 import sys
@@ -23,8 +25,12 @@ from collections.abc import Callable
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-__all__ = ["synchronize", "count_flops", "gemm_peak_gflops", "probe_peak_mb",
-           "rss_probe", "cuda_peak_mb", "Worker", "serve", "interleaved_worker_medians", "apply_allocator"]
+__all__ = ["synchronize", "count_flops", "gemm_peak_gflops", "probe_peak_mb", "rss_probe", "cuda_peak_mb",
+           "Worker", "serve", "interleaved_worker_medians", "apply_allocator", "ALLOCATORS", "cpu_model",
+           "load_average", "machine_line"]
+
+# Allocator settings every implementation runs under, as columns: glibc's defaults, hspose.allocator.
+ALLOCATORS = {"default": "glibc defaults", "retain": "heap retention"}
 
 _REPLY = "@@"  # prefix of the worker protocol's lines (anything else a worker prints is passed through)
 
@@ -142,14 +148,54 @@ class Worker:
             self.process.wait()
 
 
-def interleaved_worker_medians(workers: dict[str, Worker], rounds: int) -> dict[str, float]:
-    """Median seconds per worker over ``rounds`` interleaved rounds (each worker warmed up at start)."""
+def interleaved_worker_medians(workers: dict[str, Worker], rounds: int,
+                               between_rounds: Callable[[], float] | None = None) -> dict[str, float]:
+    """Median seconds per worker over ``rounds`` interleaved rounds (each worker warmed up at start).
+
+    ``between_rounds`` (e.g. a GEMM-peak measurement) runs after each round, while every worker
+    waits; the median of what it returns comes back under the key ``"between_rounds"``.
+    """
     times: dict[str, list[float]] = {name: [] for name in workers}
+    extra: list[float] = []
     try:
         for _ in range(rounds):
             for name, worker in workers.items():
                 times[name].append(worker.time_call())
+            if between_rounds is not None:
+                extra.append(between_rounds())
     finally:
         for worker in workers.values():
             worker.close()
-    return {name: statistics.median(values) for name, values in times.items()}
+    medians = {name: statistics.median(values) for name, values in times.items()}
+    if extra:
+        medians["between_rounds"] = statistics.median(extra)
+    return medians
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; elsewhere what ``platform`` knows)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def load_average() -> str:
+    """The 1-, 5- and 15-minute load averages, or "n/a" where the system has none."""
+    try:
+        return " ".join(f"{value:.2f}" for value in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def machine_line(threads: int, device: torch.device) -> str:
+    """One line naming the machine: CPU model, logical CPUs, torch threads, load average (and the GPU)."""
+    line = (f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, {threads} torch threads, "
+            f"load average {load_average()}")
+    if device.type == "cuda":
+        line += f", GPU {torch.cuda.get_device_name(device)}"
+    return line
