@@ -38,6 +38,7 @@ import contextlib
 import hashlib
 import sys
 import types
+import warnings
 from pathlib import Path
 
 import torch
@@ -144,6 +145,8 @@ def _import_checkout(path: Path) -> dict:
             raise ValueError(f"a module named {name!r} is already imported from {module.__file__}; the official "
                              f"code's package of that name cannot be imported in this process")
     _install_stubs()
+    # Its losses call torch.cross without dim= once per step; the deprecation says nothing about speed.
+    warnings.filterwarnings("ignore", message="Using torch.cross without specifying the dim arg")
     sys.path.insert(0, str(path))
     try:
         import absl.flags
