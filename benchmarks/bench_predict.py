@@ -3,6 +3,17 @@ PyTorch eager vs ONNX Runtime, CPU, 2 threads, side by side in one run; then the
 the camera path (``hspose predict --stream``: detector, preprocessing, network).
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_predict.py [--preset D0] [--repeats 10]
+        [--official-repo PATH] [--limit-only]
+
+First, the frame against its limits, side by side: the frame time from depth to poses
+(``PoseEstimator.estimate``, fixed masks, 5 objects, 640x480), the official network alone on the
+same five clouds (with ``--official-repo``, a checkout of Lynne-Zheng-Linfang/HS-Pose at 8bfc2ff:
+its forward and ``generate_RT`` under ``torch.no_grad()``, in this process, so under the same
+allocator setting: the estimator's heap retention), interleaved, medians; the FLOPs of the matrix
+products of each network on those clouds; and the GEMM-bound time (hspose's network FLOPs over the
+GEMM peak, a 4096² float32 ``torch.mm`` measured between rounds). With ``--official-repo`` both
+networks load the same weights (the parity recipe's official state dict, converted for hspose).
+``--limit-only`` stops after that table.
 
 Parts: preprocessing (checks, crops, back-projection, sampling), network (the forward, pose
 assembly included, as it is inside both graphs) and assembly (outputs → ObjectPose list).
@@ -28,6 +39,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from speed_common import count_flops, gemm_peak_gflops, load_average, machine_line  # noqa: E402
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.data.camera import REAL275  # noqa: E402
@@ -125,6 +139,74 @@ def measure_camera_path(estimator, depth, masks, categories, repeats, detector_r
     return rows
 
 
+class _CapturingBackend:
+    """Passes calls through to the estimator's backend and keeps the last clouds it was given."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.pool_rate, self.min_points, self.num_points = inner.pool_rate, inner.min_points, inner.num_points
+        self.points = self.category = None
+
+    def __call__(self, points, category, keep1, keep2):
+        self.points, self.category = points.copy(), category.copy()
+        return self.inner(points, category, keep1, keep2)
+
+
+def limit_table(model, depth, masks, categories, args) -> dict:
+    """The frame, the official network alone on its clouds, the FLOPs and the GEMM bound (module docstring)."""
+    estimator = PoseEstimator.from_model(model)
+    capture = _CapturingBackend(estimator.backend)
+    estimator.backend = capture
+    estimator.warmup(batch_size=len(categories))
+    estimator.estimate(depth, "real275", masks, categories)
+    points, category = torch.from_numpy(capture.points), torch.from_numpy(capture.category).long()
+    with torch.inference_mode():
+        flops = {"hspose": count_flops(lambda: model(points, category, generator=torch.Generator().manual_seed(0)))}
+    calls = {"frame": lambda: estimator.estimate(depth, "real275", masks, categories)}
+    if args.official_repo:
+        from official_code import symmetry_flags
+
+        mean, sym = model.mean_size[category], symmetry_flags(model.symmetric[category])
+
+        def official():
+            with torch.no_grad():
+                return args.official.infer(points, category, mean, sym)
+
+        official()  # warm-up
+        flops["official"] = count_flops(official)
+        calls["official network"] = official
+    times = {name: [] for name in calls}
+    peaks = []
+    for _ in range(args.repeats):
+        for name, call in calls.items():
+            tic = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - tic)
+        peaks.append(gemm_peak_gflops(torch.device("cpu")))
+    ms = {name: 1000 * statistics.median(values) for name, values in times.items()}
+    peak = statistics.median(peaks)
+    bound_ms = 1000 * flops["hspose"] / (peak * 1e9)
+    print(machine_line(args.threads, torch.device("cpu")))
+    print(f"preset {args.preset}, 5 objects (fixed masks), 640x480, {args.threads} threads, median of "
+          f"{args.repeats} interleaved rounds; GEMM peak {peak:.0f} GFLOP/s (4096² float32 torch.mm, median "
+          f"between rounds)")
+    official_ms = ms.get("official network")
+    print(f"{'frame, depth → poses (hspose)':<44}{ms['frame']:10.1f} ms")
+    if official_ms is not None:
+        print(f"{'official network alone, same 5 clouds':<44}{official_ms:10.1f} ms   "
+              f"(official / frame: {official_ms / ms['frame']:.2f}x)")
+    else:
+        print("official network alone: not measured (no --official-repo)")
+    print(f"{'hspose network FLOPs (matrix products)':<44}{flops['hspose'] / 1e9:10.2f} GFLOP")
+    if "official" in flops:
+        print(f"{'official network FLOPs (matrix products)':<44}{flops['official'] / 1e9:10.2f} GFLOP")
+    print(f"{'GEMM-bound time (hspose FLOPs / GEMM peak)':<44}{bound_ms:10.1f} ms   "
+          f"(frame / GEMM bound: {ms['frame'] / bound_ms:.2f}x)")
+    print(f"load average at the end: {load_average()}")
+    return dict(frame_ms=ms["frame"], official_network_ms=official_ms, hspose_flops=flops["hspose"],
+                official_flops=flops.get("official"), gemm_peak_gflops=peak, gemm_bound_ms=bound_ms)
+
+
 def runtime_table(model, depth, masks, categories, args):
     with tempfile.TemporaryDirectory() as tmp:
         tic = time.perf_counter()
@@ -149,12 +231,33 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--detector-repeats", type=int, default=3, help="frames timed with Mask R-CNN")
     parser.add_argument("--camera-only", action="store_true", help="skip the PyTorch vs ONNX Runtime table")
+    parser.add_argument("--official-repo", default=None,
+                        help="checkout of Lynne-Zheng-Linfang/HS-Pose at 8bfc2ff: its network on the same clouds")
+    parser.add_argument("--limit-only", action="store_true", help="stop after the frame-against-limits table")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = HSPose(HSPoseConfig.preset(args.preset)).eval()
+    args.official = None
+    if args.official_repo:
+        from official_code import load_official, synthetic_official_weights
+
+        from hspose.model.convert import convert_official_state_dict
+
+        try:
+            args.official = load_official(args.official_repo, args.preset, training=False)
+        except (FileNotFoundError, ValueError) as error:
+            parser.error(str(error))
+        weights = synthetic_official_weights(args.preset)
+        args.official.load_weights(weights)
+        args.official.network.eval()
+        model.load_state_dict(convert_official_state_dict(weights))
     depth, masks = box_scene()
     categories = ["bottle", "bowl", "camera", "can", "mug"]
+    limit_table(model, depth, masks, categories, args)
+    if args.limit_only:
+        return
+    print()
     if not args.camera_only:
         runtime_table(model, depth, masks, categories, args)
     camera = measure_camera_path(PoseEstimator.from_model(model), depth, masks, categories, args.repeats,
