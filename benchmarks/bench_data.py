@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
 
+    from hspose import safe_pickle
     from hspose.categories import MUG_ID, from_nocs_class_id
     from hspose.data.camera import load_depth
     from hspose.data.datasets import MixedSourceSampler, PoseDataset
@@ -67,7 +67,7 @@ def main() -> None:
     rot, trans, scale, handle = [], [], [], []
     for split in ("train", "test"):
         for rel in read_list(root / "Real" / f"{split}_list.txt"):
-            truth = pickle.loads((root / "Real" / f"{rel}_truth.pkl").read_bytes())
+            truth = safe_pickle.load_path(root / "Real" / f"{rel}_truth.pkl")
             label = read_label(root / "Real" / f"{rel}_label.pkl")
             ids = label["instance_ids"].tolist()
             for i, inst in enumerate(truth["instance_ids"]):

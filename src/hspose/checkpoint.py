@@ -13,6 +13,15 @@ files of writes that a SIGKILL interrupted. Since version 2 every checkpoint car
 on load: flipped bytes inside a weight are an error, not a silently different model. Official
 HS-Pose / GPV-Pose ``.pth`` files are recognised by their ``posenet_state_dict`` and converted on
 load.
+
+Reading never runs code: files are opened with ``torch.load(weights_only=True)``, whose
+unpickler builds tensors and plain containers only. The one other kind of value a checkpoint
+legitimately holds, numpy arrays, dtypes and scalars (the numpy RNG state of checkpoints written
+before it was stored as a tensor, numbers in official files), is allowed explicitly
+(:data:`NUMPY_GLOBALS`); writing converts numpy values to tensors and Python numbers
+(:func:`to_plain`). A file that needs anything else is refused with
+:class:`~hspose.safe_pickle.UnsafePickleError`; ``hspose convert-checkpoint --trust OLD NEW``
+rewrites a file the user trusts into the plain form.
 """
 
 from __future__ import annotations
@@ -20,17 +29,23 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import pickle
+import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from hspose import safe_pickle
 from hspose.fileio import atomic_write
 from hspose.model.convert import TRAINING_ONLY_PREFIXES, convert_official_state_dict
 from hspose.model.hspose import HSPose, HSPoseConfig
+from hspose.safe_pickle import UnsafePickleError
 
 __all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "is_official_checkpoint",
-           "official_to_checkpoint", "tensor_checksum"]
+           "official_to_checkpoint", "tensor_checksum", "read_checkpoint_file", "to_plain", "trusted_to_plain",
+           "NUMPY_GLOBALS"]
 
 FORMAT = "hspose-checkpoint"
 VERSION = 2  # 2: "checksum"
@@ -45,7 +60,7 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
         if key not in payload:
             raise ValueError(f"checkpoint payload lacks {key!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = {"format": FORMAT, "version": VERSION, **payload}
+    data = to_plain({"format": FORMAT, "version": VERSION, **payload})
     data["checksum"] = tensor_checksum(data)
     atomic_write(path, lambda handle: torch.save(data, handle))
     return path
@@ -74,16 +89,100 @@ def tensor_checksum(data: dict) -> str:
     return digest.hexdigest()
 
 
-def _read(path: Path) -> dict:
+def to_plain(value):
+    """``value`` with every numpy array turned into a tensor (uint32 widened to int64, which
+    torch does not fully support) and every numpy scalar into a Python number, inside nested
+    dicts, lists and tuples: what ``torch.load(weights_only=True)`` reads without an allow-list."""
+    if isinstance(value, np.ndarray):
+        array = value.astype(np.int64) if value.dtype == np.uint32 else value
+        return torch.from_numpy(np.array(array, copy=True))
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return type(value)((key, to_plain(item)) for key, item in value.items())
+    if isinstance(value, (list, tuple)) and not hasattr(value, "_fields"):
+        return type(value)(to_plain(item) for item in value)
+    return value
+
+
+_PLAIN_LEAVES = (torch.Tensor, str, int, float, bool, bytes, type(None), torch.dtype, torch.device, torch.Size)
+
+
+def trusted_to_plain(value, where: str = ""):
+    """:func:`to_plain`, and any other leaf (a file read with ``--trust`` may hold anything) as its
+    ``str``, with a warning naming its key: what ``convert-checkpoint --trust`` writes."""
+    value = to_plain(value)
+    if isinstance(value, dict):
+        return type(value)((key, trusted_to_plain(item, f"{where}/{key}")) for key, item in value.items())
+    if isinstance(value, (list, tuple)) and not hasattr(value, "_fields"):
+        return type(value)(trusted_to_plain(item, f"{where}/{i}") for i, item in enumerate(value))
+    if isinstance(value, _PLAIN_LEAVES):
+        return value
+    log.warning("checkpoint entry %s: a %s.%s, stored as its text %r", where or "/", type(value).__module__,
+                type(value).__qualname__, str(value))
+    return str(value)
+
+
+def _numpy_globals() -> list:
+    """The numpy globals an older checkpoint names, each mapped to the checked constructor of
+    :mod:`hspose.safe_pickle` (never numpy's own: ``dtype.__setstate__`` trusts the file)."""
+    return [(value, name) for name, value in safe_pickle.numpy_globals().items()]
+
+
+NUMPY_GLOBALS = _numpy_globals()
+# the deferred numpy values: torch calls __setstate__ only on instances of allowed types
+_SPEC_TYPES = [(spec, f"hspose.safe_pickle.{spec.__name__}") for spec in (safe_pickle.ArraySpec, safe_pickle.DTypeSpec)]
+_GLOBAL_IN_MESSAGE = re.compile(r"GLOBAL ([\w.]+)|global ([\w.]+)|reduce for ([\w.]+)")
+
+
+def _refused_globals(path: Path, error: Exception) -> list[str]:
+    """The globals ``path`` names beyond the allow-list (read without running the file)."""
+    allowed = {name for _, name in NUMPY_GLOBALS}
+    try:
+        found = [g for g in torch.serialization.get_unsafe_globals_in_checkpoint(path) if g not in allowed]
+    except Exception:  # not a zip checkpoint: fall back to the name in torch's message
+        found = []
+    if not found:
+        found = [next(g for g in m.groups() if g) for m in _GLOBAL_IN_MESSAGE.finditer(str(error))][:1]
+    return [".".join(safe_pickle.python3_name(*g.rsplit(".", 1))) if "." in g else g for g in found]
+
+
+def read_checkpoint_file(path: str | os.PathLike, trust: bool = False) -> dict:
+    """The dict ``torch.save`` wrote to ``path``, read with ``weights_only=True`` (no code runs).
+
+    ``trust=True`` reads with the full unpickler, which runs whatever the file names: only for
+    ``hspose convert-checkpoint --trust`` on a file the user vouches for.
+    """
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=False)
+        if trust:
+            log.warning("reading %s with the full unpickler (--trust): it may run code", path)
+            data = torch.load(path, map_location="cpu", weights_only=False)
+        else:
+            with torch.serialization.safe_globals(NUMPY_GLOBALS + _SPEC_TYPES):
+                data = safe_pickle.materialize(torch.load(path, map_location="cpu", weights_only=True))
+    except UnsafePickleError as error:  # a numpy value in the file failed its check
+        reason = getattr(error, "reason", "")
+        raise UnsafePickleError(str(path), error.global_name, reason) from None
+    except pickle.UnpicklingError as error:
+        refused = _refused_globals(path, error)
+        if refused:
+            raise UnsafePickleError(
+                str(path), ", ".join(refused),
+                hint=f"a checkpoint is read only if it holds tensors, numbers, strings, containers and numpy "
+                     f"arrays; if you trust this file, rewrite it once with "
+                     f"'hspose convert-checkpoint --trust {path} NEW.pt'") from None
+        raise ValueError(f"cannot read checkpoint {path}: {str(error).splitlines()[0]}") from None
     except Exception as error:  # truncated zip, pickle garbage, wrong file type
         raise ValueError(f"cannot read checkpoint {path}: {error}") from error
     if not isinstance(data, dict):
         raise ValueError(f"checkpoint {path} holds a {type(data).__name__}, not a dict")
     return data
+
+
+_read = read_checkpoint_file  # the earlier private name
 
 
 def is_official_checkpoint(data: dict) -> bool:

@@ -129,9 +129,14 @@ class PoseDataset(Dataset):
             handle_file=handle_file if use_file else None, cache=index_cache,
         )
         if self.index.excluded:
-            log.info("%s/%s: %d instances excluded from the index", source, split, len(self.index.excluded))
+            frames_out = sum(1 for _, instance, _ in self.index.excluded if instance == -1)
+            whole = f", {frames_out} whole frames refused" if frames_out else ""
+            log.info("%s/%s: %d instances excluded from the index%s", source, split,
+                     len(self.index.excluded) - frames_out, whole)
         if len(self.index) == 0:
-            raise ValueError(f"{self.root / source}: no usable instance in {len(self.frames)} listed frames")
+            refused = [reason for _, instance, reason in self.index.excluded if instance == -1]
+            why = f" ({len(refused)} frames refused; the first: {refused[0]})" if refused else ""
+            raise ValueError(f"{self.root / source}: no usable instance in {len(self.frames)} listed frames{why}")
 
     @property
     def excluded(self) -> list[tuple[str, int, str]]:

@@ -23,6 +23,7 @@ from hspose.categories import MUG_ID, from_nocs_class_id
 from hspose.data.layout import INDEX_CACHE_DIR, MODEL_PICKLES, file_stamp, label_path, model_pickle_path
 from hspose.data.nocs import mug_handle_lookup, read_label
 from hspose.fileio import atomic_write_bytes
+from hspose.safe_pickle import UnsafePickleError
 
 __all__ = ["InstanceIndex", "INDEX_ARRAYS", "HANDLE_MODES", "build_index", "load_index", "INDEX_CACHE_DIR"]
 
@@ -35,6 +36,7 @@ _DTYPES = {"frame": np.int64, "instance_id": np.int64, "category": np.int64, "bb
            "rotation": np.float32, "translation": np.float32, "scale": np.float32, "model": np.int64,
            "handle": np.int64}
 _SHAPES = {"bbox": (4,), "rotation": (3, 3), "translation": (3,)}
+_NAMED_REFUSALS = 3  # refused labels logged one by one; the rest are counted
 
 
 @dataclasses.dataclass
@@ -51,7 +53,7 @@ class InstanceIndex:
     model: np.ndarray  # (n,) int64 into model_names
     handle: np.ndarray  # (n,) int64 mug handle visible (1 for every other category)
     model_names: list[str]
-    excluded: list[tuple[str, int, str]]  # (frame, instance id, reason)
+    excluded: list[tuple[str, int, str]]  # (frame, instance id (-1: the whole frame), reason)
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -79,8 +81,16 @@ def build_index(root: Path, source: str, split: str, frames: list[str], models: 
     excluded = []
     model_names = sorted(models)
     model_index = {name: i for i, name in enumerate(model_names)}
+    refused = 0
     for f, rel in enumerate(frames):
-        label = read_label(label_path(root, source, rel))
+        try:
+            label = read_label(label_path(root, source, rel))
+        except UnsafePickleError as error:  # a label that would run code: the frame is left out, loudly
+            excluded.append((rel, -1, f"refused label pickle: {error}"))
+            refused += 1
+            if refused <= _NAMED_REFUSALS:
+                log.warning("%s", error)
+            continue
         counts = label.get("depth_pixels")
         counts = None if counts is None else np.asarray(counts).reshape(-1)
         for i in range(len(label["class_ids"])):
@@ -101,6 +111,10 @@ def build_index(root: Path, source: str, split: str, frames: list[str], models: 
                 ("handle", _handle(label, i, rel, handle_mode, handle_table) if mug else 1),
             ):
                 rows[key].append(value)
+    if refused:
+        log.warning("%s/%s: %d of %d frames left out: their label pickles name code, not data (the first %d "
+                    "named above; all are in the index's excluded list)", source, split, refused, len(frames),
+                    min(refused, _NAMED_REFUSALS))
     n = len(rows["frame"])
     arrays = {key: np.asarray(rows[key], dtype=_DTYPES[key]).reshape(n, *_SHAPES.get(key, ())) for key in rows}
     return InstanceIndex(**arrays, model_names=model_names, excluded=excluded)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hspose import safe_pickle
 from hspose.data.camera import load_depth, read_png
 from hspose.fileio import atomic_write, atomic_write_text
 from hspose.nocs_label import LABEL_KEYS, TruthRow, label_dict
@@ -134,7 +135,9 @@ def read_meta(path) -> list[MetaEntry]:
 
 
 def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = (), mapping: bool = False):
-    """Unpickle (Python 2 pickles too); names the file when it is missing, truncated or corrupt.
+    """Unpickle through :mod:`hspose.safe_pickle` (Python 2 pickles too); names the file when it is
+    missing, truncated or corrupt, and raises :class:`~hspose.safe_pickle.UnsafePickleError` (a
+    ValueError naming the file and the global) when it names anything but plain data.
 
     ``mapping`` (implied by ``required`` keys): the content must be a dict."""
     path = Path(path)
@@ -143,7 +146,9 @@ def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = (), mapp
     try:
         with open(path, "rb") as f:
             # latin1 lets Python-2 pickles of numpy arrays (the NOCS downloads) load on Python 3.
-            data = pickle.load(f, encoding="latin1")
+            data = safe_pickle.load(f, source=path, encoding="latin1")
+    except safe_pickle.UnsafePickleError:
+        raise
     except EOFError:
         raise ValueError(f"{path}: truncated {what} (unexpected end of file)") from None
     except (

@@ -53,6 +53,7 @@ from hspose.engine.schedule import build_scheduler
 from hspose.fileio import remove_orphan_temps
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
+from hspose.safe_pickle import UnsafePickleError
 from hspose.structures import PoseSample
 
 __all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint", "collate", "training_axes"]
@@ -256,6 +257,7 @@ class Trainer:
             "scaler": self.scaler.state_dict() if self.scaler else None,
             "step": self.step,
             "skipped_steps": self.skipped_steps,
+            # save_checkpoint stores numpy's key array as a tensor (checkpoint.to_plain)
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                     "augment": self.augment_generator.get_state(), "pool": self.pool_generator.get_state()},
@@ -281,6 +283,8 @@ class Trainer:
         for path in candidates:
             try:
                 data = load_checkpoint(path)
+            except UnsafePickleError:
+                raise  # a checkpoint that names code was put there: a person must look, not a fallback
             except ValueError as error:  # unreadable or failing its checksum: a damaged file
                 log.warning("%s; falling back to the previous checkpoint", error)
                 continue
@@ -306,7 +310,8 @@ class Trainer:
         self.step, self.skipped_steps = int(data["step"]), int(data.get("skipped_steps", 0))
         rng = data["rng"]
         random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
+        name, keys, *rest = rng["numpy"]
+        np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
         torch.set_rng_state(rng["torch"])
         if rng.get("cuda") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])

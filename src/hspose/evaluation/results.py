@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hspose import safe_pickle
 from hspose.categories import NUM_CATEGORIES
 from hspose.fileio import atomic_write
 
@@ -124,7 +125,9 @@ def load_frame_results(directory: str | os.PathLike, pattern: str = "*.pkl") -> 
     for file in files:
         with open(file, "rb") as handle:
             try:
-                frame = pickle.load(handle)
+                frame = safe_pickle.load(handle, source=file, encoding="latin1")
+            except safe_pickle.UnsafePickleError:
+                raise  # it names the file and the refused global
             except Exception as error:  # a truncated or foreign file: name it
                 raise ValueError(f"{file}: cannot unpickle: {error}") from None
         frame = validate_frame(frame, file.name)

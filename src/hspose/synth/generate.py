@@ -12,13 +12,13 @@ import json
 import logging
 import multiprocessing
 import os
-import pickle
 import time
 from pathlib import Path
 
 import numpy as np
 
 import hspose
+from hspose import safe_pickle
 from hspose.categories import MUG_ID, from_nocs_class_id
 from hspose.fileio import parallel_map
 
@@ -63,8 +63,7 @@ def _write_mug_handle(out_dir: Path, frames: int, fps: int) -> None:
     table: dict = {}
     for index in range(frames):
         prefix, scene, frame = frame_prefix(out_dir, "train", index, fps)
-        with open(f"{prefix}_truth.pkl", "rb") as f:
-            truth = pickle.load(f)
+        truth = safe_pickle.load_path(f"{prefix}_truth.pkl")
         vis = [int(v) for c, v in zip(truth["class_ids"], truth["handle_visibility"])
                if from_nocs_class_id(c) == MUG_ID]
         table.setdefault(scene, []).append(float(vis[0]) if vis else 1.0)
