@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 from torch import Tensor
 
-__all__ = ["AuxOutput", "PoseOutput", "PoseSample", "ObjectPose"]
+__all__ = ["AuxOutput", "PoseOutput", "PoseSample", "ObjectPose", "collate"]
 
 
 class AuxOutput(NamedTuple):
@@ -48,6 +48,13 @@ class PoseSample(NamedTuple):
     mean_size: Tensor     # (3,) category mean extents (the size-residual reference)
     symmetry: Tensor      # (4,) float official flags (rotational_y, xy, xz, yz), handle visibility folded in
     model_points: Tensor  # (M, 3) model surface points in the object frame (metres)
+
+
+def collate(samples: list[PoseSample]) -> PoseSample:
+    """A batch: each field of the samples stacked along a new first axis (B)."""
+    import torch
+
+    return PoseSample(*(torch.stack(field) for field in zip(*samples)))
 
 
 class ObjectPose(NamedTuple):

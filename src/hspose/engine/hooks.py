@@ -16,13 +16,12 @@ from __future__ import annotations
 import json
 import logging
 import signal
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 import torch
 
-if TYPE_CHECKING:  # the trainer imports this module
-    from hspose.engine.train import Trainer
+from hspose.structures import collate
 
 __all__ = ["HookBase", "ProgressBar", "MetricsLogger", "TensorBoardWriter", "PeriodicValidation", "LearningCurve",
            "PreciseBatchNorm", "PeriodicCheckpointer", "SignalHandler", "axis_errors_deg", "constant_axes"]
@@ -33,7 +32,7 @@ log = logging.getLogger("hspose.train")
 class HookBase:
     """Does nothing; subclasses override the moments they need. ``trainer`` is set on registration."""
 
-    trainer: Trainer
+    trainer: Any  # the hspose.engine.train.Trainer that registered it (not imported: it imports this module)
 
     def before_train(self) -> None:
         pass
@@ -182,8 +181,6 @@ class LearningCurve(HookBase):
         self.batches = None
 
     def _load(self) -> None:
-        from hspose.engine.train import collate
-
         self.batches = [collate([self.dataset.sample(int(i)) for i in self.items[s:s + self.batch_size]])
                         for s in range(0, len(self.items), self.batch_size)]
 

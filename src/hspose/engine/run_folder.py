@@ -20,15 +20,44 @@ import errno
 import fcntl
 import logging
 import os
+import re
+import subprocess
 import time
 from pathlib import Path
 
 from hspose.fileio import remove_orphan_temps
 
-__all__ = ["LOCK_NAME", "RunFolder", "RunFolderBusy", "claim_run_folder", "holds_a_run", "RunLog"]
+__all__ = ["LOCK_NAME", "RunFolder", "RunFolderBusy", "claim_run_folder", "holds_a_run", "RunLog",
+           "checkpoints_newest_first", "latest_checkpoint", "git_revision"]
 
 LOCK_NAME = ".hspose-train.lock"
+CHECKPOINT_PATTERN = re.compile(r"step_(\d+)\.pt$")
 log = logging.getLogger("hspose.train")
+
+
+def checkpoints_newest_first(out_dir: str | os.PathLike) -> list[Path]:
+    """``out_dir/checkpoints/step_*.pt``, the highest step first."""
+    folder = Path(out_dir) / "checkpoints"
+    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := CHECKPOINT_PATTERN.match(p.name))]
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
+    found = checkpoints_newest_first(out_dir)
+    return found[0] if found else None
+
+
+def git_revision() -> str:
+    """The source tree's short commit (``-dirty`` with uncommitted changes), or "unknown"."""
+    try:
+        root = Path(__file__).resolve().parents[3]
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 class RunFolderBusy(ValueError):

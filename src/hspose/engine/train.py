@@ -20,7 +20,6 @@ import logging
 import os
 import random
 import re
-import subprocess
 import time
 import warnings
 from pathlib import Path
@@ -36,6 +35,7 @@ from hspose.checkpoint import load_checkpoint, save_checkpoint
 from hspose.config import ExperimentConfig, config_to_dict, model_config, save_config
 from hspose.data.augment import Augmenter
 from hspose.data.datasets import MixedDataset, MixedSourceSampler, PoseDataset
+from hspose.engine.distributed import DistributedContext, process_group
 from hspose.engine.hooks import (
     HookBase,
     LearningCurve,
@@ -49,40 +49,25 @@ from hspose.engine.hooks import (
     constant_axes,
 )
 from hspose.engine.optim import build_optimizer
+from hspose.engine.precise_bn import batch_norms, recompute_batch_norm
+from hspose.engine.run_folder import (
+    RunFolder,
+    RunLog,
+    checkpoints_newest_first,
+    claim_run_folder,
+    git_revision,
+    latest_checkpoint,
+)
+from hspose.engine.sampling import RankSampler
 from hspose.engine.schedule import build_scheduler
-from hspose.fileio import remove_orphan_temps
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
 from hspose.safe_pickle import UnsafePickleError
-from hspose.structures import PoseSample
+from hspose.structures import PoseSample, collate
 
 __all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint", "collate", "training_axes"]
 
 log = logging.getLogger("hspose.train")
-CHECKPOINT_PATTERN = re.compile(r"step_(\d+)\.pt$")
-
-
-def git_revision() -> str:
-    try:
-        root = Path(__file__).resolve().parents[3]
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=5)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def checkpoints_newest_first(out_dir: str | Path) -> list[Path]:
-    folder = Path(out_dir) / "checkpoints"
-    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := CHECKPOINT_PATTERN.match(p.name))]
-    return [p for _, p in sorted(found, reverse=True)]
-
-
-def latest_checkpoint(out_dir: str | Path) -> Path | None:
-    found = checkpoints_newest_first(out_dir)
-    return found[0] if found else None
 
 
 def build_datasets(config: ExperimentConfig) -> tuple[MixedDataset, list[float]]:
@@ -104,29 +89,8 @@ def build_datasets(config: ExperimentConfig) -> tuple[MixedDataset, list[float]]
     return MixedDataset(datasets), probabilities
 
 
-class _RankSampler(Sampler[int]):
-    """Sample positions of one rank: global step s, rank r takes positions (s·W + r)·B … + B − 1."""
-
-    def __init__(self, base: MixedSourceSampler, batch_size: int, rank: int, world: int, start_step: int,
-                 steps: int):
-        self.base, self.batch_size, self.rank, self.world = base, batch_size, rank, world
-        self.start_step, self.steps = start_step, steps
-
-    def __len__(self) -> int:
-        return (self.steps - self.start_step) * self.batch_size
-
-    def __iter__(self):
-        for step in range(self.start_step, self.steps):
-            first = (step * self.world + self.rank) * self.batch_size
-            for position in range(first, first + self.batch_size):
-                yield self.base.index_at(position)
-
-
-def collate(samples: list[PoseSample]) -> PoseSample:
-    return PoseSample(*(torch.stack(field) for field in zip(*samples)))
-
-
-_collate = collate  # the earlier private name
+_collate = collate  # the earlier private names
+_RankSampler = RankSampler
 
 
 def _to_device(batch: PoseSample, device: torch.device) -> PoseSample:
@@ -149,30 +113,16 @@ def _deterministic_kernels(enabled: bool, device: torch.device):
         torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
 
 
-def _resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"train.device={name} but no CUDA device is available")
-    return device
-
-
 class Trainer:
     """One training run (see the module docstring); ``run()`` trains to ``train.steps``."""
 
     def __init__(self, config: ExperimentConfig, resume: str | Path | bool | None = None, force: bool = False):
         self.config = config
         self.resume_requested, self.force = bool(resume), bool(force)
-        self.distributed = dist.is_available() and dist.is_initialized()
-        self.rank = dist.get_rank() if self.distributed else 0
-        self.world = dist.get_world_size() if self.distributed else 1
-        self.is_main = self.rank == 0
-        device = _resolve_device(config.train.device)
-        if self.distributed and device.type == "cuda":
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-            torch.cuda.set_device(device)
-        self.device = device
+        self.context = DistributedContext.current(config.train.device)
+        self.distributed, self.rank, self.world = self.context.distributed, self.context.rank, self.context.world
+        self.is_main, self.device = self.context.is_main, self.context.device
+        device = self.device
         threads = config.train.threads or max(1, (os.cpu_count() or 2) - config.data.workers)
         torch.set_num_threads(threads)
         self.out_dir = Path(config.train.out_dir)
@@ -182,6 +132,8 @@ class Trainer:
         self.last_values: dict[str, float] = {}
         self.samples_per_s = self.data_fraction = self.data_time = 0.0
         self._datasets: tuple[MixedDataset, list[float]] | None = None
+        self.run_log = RunLog()  # out_dir/train.log, from the claim of the folder on
+        self.run_folder: RunFolder | None = None
 
         seed = config.seed + self.rank
         random.seed(seed)
@@ -206,21 +158,17 @@ class Trainer:
         if config.train.amp == "fp16" and device.type == "cuda":
             self.scaler = torch.amp.GradScaler("cuda")
         if resume and self.out_dir.is_dir():
-            self.datasets()  # a bad data root fails here, before the run's log is touched
+            self.datasets()  # a bad data root fails here, before anything is read from the run
             if self.is_main:
-                _log_to_file(self)  # so that a fallback to an older checkpoint is in the run's log too
+                self.run_log.collect()  # a fallback to an older checkpoint goes into the run's log too
         try:
             if resume is True:
                 self._resume_latest()
             elif resume:
                 self.load(Path(resume))
-        except BaseException:
-            _stop_log_file(self)
-            raise
-        self.ddp_model = self.model
-        if self.distributed:
-            self.ddp_model = torch.nn.parallel.DistributedDataParallel(
-                self.model, device_ids=[device.index] if device.type == "cuda" else None)
+        finally:
+            self.run_log.stop_collecting()  # nothing is written before run() claims the folder
+        self.ddp_model = self.context.wrap(self.model)
 
     # ------------------------------------------------------------------ parts (override to change)
     def build_model(self) -> torch.nn.Module:
@@ -342,7 +290,7 @@ class Trainer:
         batch = self.config.train.batch_size
         total_positions = self.config.train.steps * self.world * batch
         base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
-        sampler = _RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
+        sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
         return self._data_loader(sampler, seed_offset=3 + self.rank)
 
     # ------------------------------------------------------------------ one step
@@ -392,30 +340,19 @@ class Trainer:
         values["total"] = float(loss.detach())
         return values, finite
 
-    @torch.no_grad()
     def recompute_batch_norm(self, num_batches: int) -> None:
-        """Precise BN: running statistics = the plain average over ``num_batches`` fresh batches."""
-        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-        if not norms or num_batches <= 0:
+        """Precise BN (:mod:`hspose.engine.precise_bn`) over ``num_batches`` batches that no training
+        step draws: the sample positions past the end of training."""
+        if num_batches <= 0 or not batch_norms(self.model):
             return
         dataset, probabilities = self.datasets()
         batch = self.config.train.batch_size
-        # positions past the end of training: samples no training step has drawn
         first = self.config.train.steps * self.world * batch
         sampler = MixedSourceSampler(dataset.sizes, probabilities, num_samples=first + num_batches * batch,
                                      seed=self.config.seed, start=first)
         loader = self._data_loader(sampler, seed_offset=4)
-        momenta = [m.momentum for m in norms]
-        for m in norms:
-            m.reset_running_stats()
-            m.momentum = None  # cumulative moving average
-        self.model.train()
         generator = torch.Generator().manual_seed(self.config.seed + 5)
-        for samples in loader:
-            samples = _to_device(samples, self.device)
-            self.model(samples.points, samples.category, generator=generator)
-        for m, momentum in zip(norms, momenta):
-            m.momentum = momentum
+        recompute_batch_norm(self.model, loader, self.device, generator)
         log.info("BatchNorm statistics recomputed over %d batches", num_batches)
 
     # ------------------------------------------------------------------ hooks and the loop
@@ -462,35 +399,33 @@ class Trainer:
         return LearningCurve(e.curve_every, held_out, e.curve_samples, constant_axes(rotations, x_valid),
                              seed=e.seed, batch_size=self.config.train.batch_size)
 
-    def _prepare_out_dir(self) -> None:
-        """Check the data first, then claim the output folder: nothing is written for a doomed run."""
+    def claim_out_dir(self) -> None:
+        """Check the data first, then claim the output folder (:mod:`hspose.engine.run_folder`: one
+        run per folder, locked before anything is written); nothing is written for a doomed run."""
         self.datasets()
         if not self.is_main:
             return
-        if not self.resume_requested and self.out_dir.is_dir() and any(self.out_dir.iterdir()):
-            aside = self.out_dir.with_name(f"{self.out_dir.name}.previous-{time.strftime('%Y%m%d-%H%M%S')}")
-            if not self.force:
-                held = ", ".join(sorted(p.name for p in self.out_dir.iterdir())[:4])
-                raise ValueError(f"{self.out_dir} already holds a run ({held}…); add --resume to continue it, "
-                                 f"or --force to move it aside (to {aside.name})")
-            self.out_dir.rename(aside)
-            log.warning("moved the earlier run in %s aside to %s", self.out_dir, aside)
-        checkpoints = self.out_dir / "checkpoints"
-        for orphan in remove_orphan_temps(checkpoints):
-            log.info("removed the unfinished checkpoint write %s", orphan)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        _log_to_file(self)
+        self.run_folder = claim_run_folder(self.out_dir, resume=self.resume_requested, force=self.force)
+        self.run_log.start(self.out_dir)
         save_config(self.config, self.out_dir / "config.yaml")
         log.info("config: %s", json.dumps(config_to_dict(self.config)))
         log.info("git revision %s, seed %d, world size %d, device %s, threads %d", git_revision(),
                  self.config.seed, self.world, self.device, torch.get_num_threads())
 
+    _prepare_out_dir = claim_out_dir  # the earlier private name
+
+    def _release_out_dir(self) -> None:
+        self.run_log.stop()
+        if self.run_folder is not None:
+            self.run_folder.release()
+            self.run_folder = None
+
     def run(self) -> dict:
         """Train from the current step to ``train.steps`` (or until a stop request), running the hooks."""
         try:
-            self._prepare_out_dir()
+            self.claim_out_dir()
         except BaseException:
-            _stop_log_file(self)
+            self._release_out_dir()
             raise
         if not self.hooks:
             self.register_hooks(self.build_hooks())
@@ -516,7 +451,7 @@ class Trainer:
         finally:
             for hook in self.hooks:
                 hook.after_train()
-            _stop_log_file(self)
+            self._release_out_dir()
         return {"step": self.step, "skipped_steps": self.skipped_steps, "last": self.last_values,
                 "interrupted": self._stop_signal is not None}
 
@@ -540,35 +475,10 @@ def train(config: ExperimentConfig, resume: str | Path | bool | None = None, for
     aside to ``<out_dir>.previous-<time>``); the data root is checked before anything is written.
     """
     retain_freed_memory()
-    started_here = False
-    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() and config.train.device != "cpu" else "gloo"
-        dist.init_process_group(backend)
-        started_here = True
-    try:
-        trainer = Trainer(config, resume=resume, force=force)
-        return trainer.run()
-    finally:
-        if started_here:
-            dist.destroy_process_group()
-
-
-def _log_to_file(trainer: Trainer) -> None:
-    """Copy the ``hspose`` log into ``out_dir/train.log`` until :func:`_stop_log_file`."""
-    if not trainer.is_main or getattr(trainer, "_log_handler", None) is not None:
-        return
-    trainer.out_dir.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(trainer.out_dir / "train.log")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    root = logging.getLogger("hspose")
-    root.addHandler(handler)
-    root.setLevel(logging.INFO)
-    trainer._log_handler = handler
+    with process_group(config.train.device):
+        return Trainer(config, resume=resume, force=force).run()
 
 
 def _stop_log_file(trainer: Trainer) -> None:
-    handler = getattr(trainer, "_log_handler", None)
-    if handler is not None:
-        logging.getLogger("hspose").removeHandler(handler)
-        handler.close()
-        trainer._log_handler = None
+    """Stop copying the log into the run's ``train.log`` (the earlier helper of ``engine.demo``)."""
+    trainer.run_log.stop()
