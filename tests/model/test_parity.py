@@ -5,15 +5,26 @@ import torch
 
 from hspose import HSPose, HSPoseConfig
 from hspose.model.convert import convert_official_state_dict
+from hspose.model.neighborhoods import Neighborhoods
 
 from official_weights import make_official_state_dict
 from parity_data import PRESET_OF_CONFIG, all_cases, load_case, recorded_neighbors
 
 OUTPUTS = ["axis_y", "axis_x", "conf_y", "conf_x", "translation", "size_residual", "size", "rotation"]
 AUX = {"recon": "recon", "face_normal": "face_normal", "face_dis": "face_distance", "face_f": "face_confidence"}
-# Differences observed when only the kNN is recomputed (the "free" tolerances of docs/parity.md), with margin.
-FREE_TOLERANCE = {"axis_y": 3e-2, "axis_x": 3e-2, "conf_y": 3e-2, "conf_x": 3e-2, "rotation": 3e-2,
+# The "free" run (hspose's own kNN, seeded pooling) against the official outputs: near-tied
+# feature-space neighbours flip, and a flipped neighbour moves an object's output. The largest
+# differences over the six cases were 8.3e-3 (axes, confidences, rotation: hspose_k20 box_b4) and
+# 4.9e-2 (translation, size: hspose_k20 mixed_b6, one object); each tolerance is that times 2,
+# rounded up (the margin for another CPU's rounding flipping other near ties).
+FREE_TOLERANCE = {"axis_y": 2e-2, "axis_x": 2e-2, "conf_y": 2e-2, "conf_x": 2e-2, "rotation": 2e-2,
                   "translation": 1e-1, "size_residual": 1e-1, "size": 1e-1}
+# The feature-space (RF-F) neighbour sets of the free run against the recorded official ones:
+# on average over the points of every layer of every case at least this share is the same (the
+# lowest seen was 99.5 %: hspose_k20 mixed_b6 conv4_rff), and every point keeps at least half of
+# its neighbours (the lowest seen: 6 of 8).
+FREE_NEIGHBOUR_SHARE = 0.99
+FREE_NEIGHBOUR_SHARE_PER_POINT = 0.5
 
 
 def build(config, data):
@@ -48,12 +59,28 @@ def test_tight_parity_with_recorded_indices(case):
         torch.testing.assert_close(feat[:, :64], torch.from_numpy(data["feat_head64"]), rtol=0, atol=2e-4)
 
 
-def test_free_parity_with_own_knn_and_seeded_pooling(case):
+def test_free_parity_with_own_knn_and_seeded_pooling(case, monkeypatch):
     config, data, model = case
     points, category = torch.from_numpy(data["points"]), torch.from_numpy(data["category"])
     generator = torch.Generator().manual_seed(int(data["pool_seed"]))
+    searched = {}
+    search = Neighborhoods.features
+
+    def recording(self, tag, features, k):
+        searched[tag] = search(self, tag, features, k)
+        return searched[tag]
+
+    monkeypatch.setattr(Neighborhoods, "features", recording)
     with torch.no_grad():
         out = model(points, category, generator=generator, return_aux=True)
+    recorded = sorted(k[len("knn__"):] for k in data if k.startswith("knn__") and k.endswith("_rff"))
+    assert sorted(searched) == recorded  # GPV-Pose has no feature-space search, HS-Pose one per RF-F layer
+    for tag in recorded:
+        ours, theirs = searched[tag], torch.from_numpy(data[f"knn__{tag}"])
+        assert ours.shape == theirs.shape, tag
+        share = (ours.unsqueeze(-1) == theirs.unsqueeze(-2)).any(-1).double().mean(-1)  # (B, M) per point
+        assert share.mean() >= FREE_NEIGHBOUR_SHARE, f"{config} {tag}: {share.mean():.4f} of the neighbours shared"
+        assert share.min() >= FREE_NEIGHBOUR_SHARE_PER_POINT, f"{config} {tag}: a point keeps {share.min():.2f}"
     for name in OUTPUTS:
         # GPV-Pose has only position kNN and is smooth: the tight tolerance holds without injection.
         tol = 1e-4 if config.startswith("gpv") else FREE_TOLERANCE[name]
