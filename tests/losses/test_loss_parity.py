@@ -10,8 +10,12 @@ from hspose.structures import AuxOutput, PoseOutput, PoseSample
 from parity_data import CASES, load_case
 
 HS_CONFIGS = ("hspose_k10", "hspose_k20")
-# the weighted 3x3 least-squares plane fit of the official code is ill-conditioned in float32
-VOTE_TERMS = {"recon_point_vote", "recon_point_r", "recon_point_t", "recon_point_s", "recon_point_self"}
+# The weighted 3x3 least-squares plane fit of the official code is ill-conditioned in float32, so
+# the box-voting terms differ more than the others. The largest differences over the four cases
+# (float32 and float64 alike) were 4.4e-5 (vote), 3.7e-5 (r), 1.6e-4 (t), 3.8e-4 (s) and 1.2e-4
+# (self); each tolerance is 3 times that, rounded up.
+VOTE_TOLERANCE = {"recon_point_vote": 1.4e-4, "recon_point_r": 1.2e-4, "recon_point_t": 5e-4,
+                  "recon_point_s": 1.2e-3, "recon_point_self": 4e-4}
 
 
 def _case_inputs(data):
@@ -62,7 +66,7 @@ def test_every_term_matches_official(config, case):
         if official == "Prop_sym_rt":
             reference = float(data["loss_crossdim_last__Prop_sym_rt"])  # per-sample cross product
         errors[official] = abs(float(terms[ours]) - reference)
-        atol = 5e-3 if official in VOTE_TERMS else 1e-4
+        atol = VOTE_TOLERANCE.get(official, 1e-4)
         assert errors[official] <= atol, (official, float(terms[ours]), reference)
     total = float(sum(terms.values()))
     np.testing.assert_allclose(total, float(data["loss_crossdim_last__total"]), rtol=1e-4)
@@ -79,5 +83,5 @@ def test_parity_in_float64_too():
     target = PoseSample(*[to64(v) for v in target])
     terms = HSPoseCriterion(official_plane_offset=True)(output, target)
     for official, ours in OFFICIAL_LOSS_NAMES.items():
-        atol = 5e-3 if official in VOTE_TERMS else 1e-4
+        atol = VOTE_TOLERANCE.get(official, 1e-4)
         assert abs(float(terms[ours]) - float(data[f"loss__{official}"])) <= atol, official
