@@ -58,8 +58,14 @@ def test_model_pickles_nocs_units_and_mug_meta(prepared_tree):
     mug = models["mug_a_norm"]
     assert abs(np.linalg.norm(2 * np.abs(mug).max(0)) - 1) < 1e-6
     shift, scale = read_mug_meta(root / "obj_models" / "mug_meta.pkl")["mug_a_norm"]
-    # Body axis at x = -0.01 m in the model; NOCS = metric / ‖extents‖: shift ≈ +0.01/‖e‖.
-    assert abs(shift[0] - 0.01 / np.linalg.norm([0.1, 0.1, 0.08])) < 0.01 and 0 < scale < 1
+    # By hand: the mug's tight box spans x -0.05..0.05, y -0.05..0.05, z -0.04..0.04 m (NOCS = metric
+    # / its diagonal ‖(0.1, 0.1, 0.08)‖). The body (x -0.05..0.03, diameter the z extent 0.08) has its
+    # axis at x = -0.01 m, so the shift is +0.01 m along x; after it the box reaches (0.06, 0.05,
+    # 0.04) m from the axis, so scale = ‖(0.1, 0.1, 0.08)‖ / ‖2 · (0.06, 0.05, 0.04)‖.
+    diagonal = np.linalg.norm([0.1, 0.1, 0.08])
+    assert abs(shift[0] * diagonal - 0.01) < 0.001  # within 1 mm
+    assert shift[1] == 0 and shift[2] == 0
+    assert scale == pytest.approx(diagonal / np.linalg.norm([0.12, 0.10, 0.08]), rel=1e-4)
     camera = read_model_points(root / "obj_models" / "camera_train.pkl")
     assert list(camera) == ["0123abcd"]
 
