@@ -2,7 +2,9 @@
 # One prepared GPU check, under 8 minutes on one GPU (every step has its own time limit):
 #   1. tests/test_cuda.py (GPU forward = CPU forward, training kernels on the GPU, a bf16 step);
 #   2. D0 training steps/s at batch 16, fp32 and bf16 (autocast), against the official-cost step;
-#   3. inference objects/s at batch 1 and 32 against the official forward under no_grad.
+#   3. inference objects/s at batch 1 and 32 against the official forward under no_grad;
+#   4. a D0 training step and an inference forward under torch.cuda.set_sync_debug_mode("error")
+#      (benchmarks/sync_check.py: any host synchronisation is an error).
 # Timings are synchronised (torch.cuda.synchronize around each timed call) and interleaved.
 #
 #     bash benchmarks/gpu_check.sh            # writes runs/gpu_check/*.txt and *.json
@@ -42,4 +44,6 @@ step train_bf16 100 "$PYTHON" benchmarks/bench_train.py --device cuda --presets 
     --dtype bfloat16 --json "$OUT/train_bf16.json"
 step inference 120 "$PYTHON" benchmarks/bench_inference.py --device cuda --presets D0 --batches 1 32 --rounds 5 \
     --json "$OUT/inference.json"
+step sync_check 120 "$PYTHON" benchmarks/sync_check.py --device cuda --batch 16
+step sync_check_bf16 120 "$PYTHON" benchmarks/sync_check.py --device cuda --batch 16 --dtype bfloat16
 exit $status

@@ -144,7 +144,7 @@ class HSEncoder(nn.Module):
         layer = self.pool1 if j == 1 else self.pool2
         size = hood.sizes[level]
         near = hood.position(level, points, layer.num_neighbors, f"pool{j}")
-        keep = hood.keep(f"pool{j}_keep", size // layer.rate, lambda: layer.sample_keep(size, generator))
+        keep = hood.keep(f"pool{j}_keep", size // layer.rate, lambda: layer.sample_keep(size, generator), size)
         return layer(points, features, near, keep)
 
     def min_points(self) -> int:

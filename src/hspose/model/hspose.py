@@ -22,10 +22,11 @@ from hspose.categories import NUM_CATEGORIES, SYMMETRIC_AT_TEST, mean_size_table
 from hspose.geometry.rotation import orthogonalize_axes, rotation_from_axes
 from hspose.model.encoder import HSEncoder
 from hspose.model.heads import BoxFaceHead, PointMLP, PooledRegressionHead, ReconstructionHead
+from hspose.ops import accelerator
 from hspose.ops.graph import cloud_centroid
 from hspose.structures import AuxOutput, PoseOutput
 
-__all__ = ["HSPoseConfig", "HSPose", "PRESETS", "assemble_rotation"]
+__all__ = ["HSPoseConfig", "HSPose", "PRESETS", "assemble_rotation", "one_hot_category"]
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,15 @@ PRESETS: dict[str, dict] = {
 }
 
 
+def one_hot_category(category: Tensor, num_categories: int, dtype: torch.dtype) -> Tensor:
+    """(B,) ids → (B, num_categories) one-hot of ``dtype``; an out-of-range id gives a zero row.
+
+    A comparison with the id range, not ``F.one_hot``, which reads the ids' range on the host.
+    """
+    ids = torch.arange(num_categories, device=category.device)
+    return (category.unsqueeze(-1) == ids).to(dtype)
+
+
 def assemble_rotation(axis_y: Tensor, axis_x: Tensor, conf_y: Tensor, conf_x: Tensor,
                       symmetric: Tensor) -> Tensor:
     """R from the two axes: confidence-weighted orthogonalisation, y kept exactly where ``symmetric``."""
@@ -147,16 +157,23 @@ class HSPose(nn.Module):
             raise ValueError(f"category must be int64 (0-based ids), got {category.dtype}")
         if points.shape[0] == 0:
             raise ValueError("empty batch")
-        if ((category < 0) | (category >= self.config.num_categories)).any():
-            raise ValueError(f"category ids must be in 0..{self.config.num_categories - 1}, got {category.tolist()}")
         minimum = self.encoder.min_points()
         if points.shape[1] < minimum:
             raise ValueError(f"need at least {minimum} points for neighbour counts {self.config.num_neighbors}/"
                              f"{self.config.context_neighbors} at every level, got N={points.shape[1]}")
-        if not torch.isfinite(points).all():
-            raise ValueError("points contain NaN or inf")
         if self.training and points.shape[0] < 2:
             raise ValueError("training needs a batch of at least 2 (BatchNorm after the point max)")
+        last = self.config.num_categories - 1
+        valid_category = (category >= 0) & (category <= last)
+        if accelerator.device_checks(points):
+            # On the device, without waiting for it: a bad value stops the next synchronisation.
+            torch._assert_async(valid_category.all() & torch.isfinite(points).all(),
+                                f"category ids must be in 0..{last} and points finite")
+            return
+        if not valid_category.all():
+            raise ValueError(f"category ids must be in 0..{last}, got {category.tolist()}")
+        if not torch.isfinite(points).all():
+            raise ValueError("points contain NaN or inf")
 
     # ------------------------------------------------------------------ features
     def point_features(self, points: Tensor, category: Tensor, generator: torch.Generator | None = None,
@@ -164,7 +181,7 @@ class HSPose(nn.Module):
         """(B, N, 1286) per-point feature fed to the heads (for inspection and parity checks)."""
         self._check_inputs(points, category)
         enc = self.encoder(points - cloud_centroid(points), generator, neighbors)
-        one_hot = F.one_hot(category.long(), self.config.num_categories).to(points.dtype)
+        one_hot = one_hot_category(category, self.config.num_categories, points.dtype)
         return torch.cat([enc.per_point(), one_hot.unsqueeze(1).expand(-1, points.shape[1], -1)], -1)
 
     # ------------------------------------------------------------------ forward
@@ -192,7 +209,7 @@ class HSPose(nn.Module):
         enc = self.encoder(centred, generator, neighbors)
         with_aux = self.training or return_aux
         # [feat, one-hot]: the one-hot is per object, so its product is a column pick per sample.
-        parts = [*enc.parts(), F.one_hot(category, self.config.num_categories).to(points.dtype)]
+        parts = [*enc.parts(), one_hot_category(category, self.config.num_categories, points.dtype)]
 
         rot_y = self.rot_y_head(parts)
         rot_x = self.rot_x_head(parts)

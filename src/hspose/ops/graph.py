@@ -61,7 +61,7 @@ def graph_max_pool(points: Tensor, features: Tensor, neighbors: Tensor, keep: Te
     Returns:
         (points[:, keep] (B, N', 3), pooled features (B, N', C)).
     """
-    keep = keep.to(points.device)
+    keep = keep.to(points.device, non_blocking=True)  # a host keep-set reaches the device without a sync
     return points[:, keep], neighborhood_max(features, neighbors[:, keep])
 
 

@@ -30,6 +30,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from hspose.ops import accelerator
+
 __all__ = ["available", "supports", "disabled", "response_forward", "response_backward", "gather_max_forward",
            "gather_max_backward", "gather_add_", "add_rows_", "knn_select", "knn_select_points", "check_index",
            "cache_dir"]
@@ -201,7 +203,14 @@ def _check(code: int) -> None:
 
 
 def check_index(index: Tensor, bound: int, what: str = "neighbour indices") -> None:
-    """Out-of-range indices are an IndexError before any kernel runs (the kernels read unchecked)."""
+    """Out-of-range indices are an IndexError before any kernel runs (the kernels read unchecked).
+
+    Under the accelerator rules (:mod:`hspose.ops.accelerator`: CUDA, or being compiled) this reads
+    nothing on the host: there the indices come from hspose's own searches, or from
+    ``Neighborhoods.injected``, which checks injected ones on the device once per forward.
+    """
+    if accelerator.device_checks(index):
+        return
     if index.numel() and (int(index.min()) < 0 or int(index.max()) >= bound):
         raise IndexError(f"{what} must lie in [0, {bound}), got [{int(index.min())}, {int(index.max())}]")
 

@@ -1,0 +1,57 @@
+"""The rules hspose follows on an accelerator (CUDA), and a switch that applies them to CPU tensors.
+
+Two things differ from CPU:
+
+- **Value checks run on the device.** Reading a tensor's value on the host (``if (x < 0).any()``)
+  waits for the GPU's queue; on an accelerator input checks become ``torch._assert_async`` (a
+  device-side assertion that stops the next synchronisation with an error) and index checks are
+  left to the indexing kernels' own device asserts. On CPU a bad input keeps raising
+  ``ValueError`` at once. Inside ``torch.compile`` the checks run on the device too, so the
+  graph needs no break.
+- **Neighbour ranking in float32.** Consumer GPUs run float64 at 1/32 to 1/64 of the float32 rate;
+  :mod:`hspose.ops.knn` ranks in float32 there and re-ranks near-ties exactly (see
+  :func:`hspose.ops.knn.knn_indices`). CPU and exported graphs rank in float64, as their parity
+  tests require.
+
+:func:`emulated` makes CPU tensors follow the accelerator rules in this thread, so CPU tests can
+run the code a GPU runs (with :func:`hspose.ops.native.disabled` for the PyTorch operator path).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor
+
+__all__ = ["emulated", "is_accelerated", "device_checks", "float32_ranking"]
+
+_state = threading.local()
+
+
+@contextlib.contextmanager
+def emulated() -> Iterator[None]:
+    """Apply the accelerator rules to CPU tensors in this thread (nestable)."""
+    depth = getattr(_state, "depth", 0)
+    _state.depth = depth + 1
+    try:
+        yield
+    finally:
+        _state.depth = depth
+
+
+def is_accelerated(tensor: Tensor) -> bool:
+    """Whether ``tensor`` follows the accelerator rules: any non-CPU device, or CPU inside :func:`emulated`."""
+    return tensor.device.type != "cpu" or getattr(_state, "depth", 0) > 0
+
+
+def device_checks(tensor: Tensor) -> bool:
+    """Whether value checks on ``tensor`` must stay on the device (accelerator, or being compiled)."""
+    return is_accelerated(tensor) or torch.compiler.is_compiling()
+
+
+def float32_ranking(tensor: Tensor) -> bool:
+    """Whether neighbour searches over ``tensor`` rank in float32 (accelerators, not exported graphs)."""
+    return is_accelerated(tensor) and not torch.compiler.is_exporting()
