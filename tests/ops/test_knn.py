@@ -109,3 +109,102 @@ def test_fused_ranking_gives_the_same_indices_on_tied_millimetre_clouds(seed):
         assert torch.equal(knn_indices(x, 20), expected)
     coarse = points[:, ::4]
     assert torch.equal(nearest_index(points, coarse), _previous_ranking(points, coarse).argmin(-1))
+
+
+# --- float32 ranking (accelerators): a float32 pass, then the exact ranking of its best candidates ---
+
+def _both_rankings(x, k, y=None):
+    """(float64 ranking, accelerator ranking) of the PyTorch path, indices (B, N, k)."""
+    from hspose.ops import accelerator, native
+
+    with native.disabled():
+        search = (lambda: knn_indices(x, k)) if y is None else (lambda: nearest_index(x, y).unsqueeze(-1))
+        reference = search()
+        with accelerator.emulated():
+            ours = search()
+    return reference, ours
+
+
+def _assert_equal_up_to_float32_near_ties(x, reference, ours, y=None):
+    """Wherever the indices differ, the two picks are tied in exact distance to within the float32
+    pass's rounding bound: rank by rank, |d(ours) − d(reference)| ≤ 2 (D + 2) ε32 (|x_i|² + max |y|²)."""
+    y = x if y is None else y
+    x64, y64 = x.double(), y.double()
+    batch = torch.arange(x.shape[0]).view(-1, 1, 1)
+
+    def exact(idx):
+        return ((y64[batch, idx] - x64.unsqueeze(2)) ** 2).sum(-1).sort(-1).values
+
+    scale = (x64 * x64).sum(-1) + (y64 * y64).sum(-1).amax(-1, keepdim=True)
+    bound = 2 * (x.shape[-1] + 2) * torch.finfo(torch.float32).eps * scale
+    gap = (exact(ours) - exact(reference)).abs().amax(-1)
+    assert (gap <= bound).all(), f"largest gap {float((gap / bound).max()):.3g} of the bound"
+    assert not (ours == torch.arange(x.shape[1]).view(1, -1, 1)).any() if x is y else True
+
+
+@pytest.mark.parametrize("dim,k", [(3, 10), (3, 20), (64, 10), (128, 8)])
+def test_float32_ranking_equals_the_float64_ranking_on_untied_clouds(dim, k):
+    g = torch.Generator().manual_seed(dim + k)
+    x = torch.randn(3, 400, dim, generator=g) * 0.05
+    reference, ours = _both_rankings(torch.relu(x) if dim > 3 else x, k)
+    assert torch.equal(ours, reference)
+    coarse = x[:, ::4, :3].contiguous()
+    reference, ours = _both_rankings(x[..., :3].contiguous(), 1, coarse)
+    assert torch.equal(ours, reference)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_float32_ranking_on_tied_millimetre_clouds_differs_only_at_near_ties(seed):
+    # The clouds of test_fused_ranking_…: quantised depth, tiled, and features rounded to 0.01.
+    g = torch.Generator().manual_seed(seed)
+    grid = torch.randint(-40, 41, (2, 300, 3), generator=g).float() / 1000.0
+    points = torch.cat([grid, grid, grid, grid[:, :128]], dim=1)
+    points = points - points.double().mean(1, keepdim=True).float()
+    features = torch.relu(points @ torch.randn(3, 16, generator=g)).round(decimals=2)
+    rows_equal = []
+    for x in (points, features):
+        reference, ours = _both_rankings(x, 20)
+        _assert_equal_up_to_float32_near_ties(x, reference, ours)
+        rows_equal.append((ours == reference).all(-1).float().mean())
+    coarse = points[:, ::4]
+    reference, ours = _both_rankings(points, 1, coarse)
+    _assert_equal_up_to_float32_near_ties(points, reference, ours, coarse)
+    # Positions (ties only among exact duplicates, ordered by index in both passes) agree row for row;
+    # features rounded to 0.01 tie in groups larger than the re-ranked margin at a few rows.
+    assert rows_equal[0] == 1 and rows_equal[1] > 0.95
+
+
+def test_float32_ranking_on_the_recorded_clouds_and_their_features():
+    """Every search of a D0 forward on the recorded parity clouds (positions and the features RF-F
+    searches), ranked both ways."""
+    from parity_data import load_case
+
+    from hspose import HSPose, HSPoseConfig
+    from hspose.model import neighborhoods
+
+    searched = []
+
+    def recording(points, k, chunk_size=None):
+        searched.append((points.clone(), k))
+        return knn_indices(points, k, chunk_size)
+
+    torch.manual_seed(0)
+    model = HSPose(HSPoseConfig.preset("D0")).eval()
+    total = equal = rows = rows_equal = 0
+    for case in ("mixed_b6",):  # every category; box_b4 adds nothing the tied clouds above lack
+        data = load_case("hspose_k10", case)
+        searched.clear()
+        with pytest.MonkeyPatch.context() as patch, torch.no_grad():
+            patch.setattr(neighborhoods, "knn_indices", recording)
+            model(torch.from_numpy(data["points"]), torch.from_numpy(data["category"]),
+                  generator=torch.Generator().manual_seed(0))
+        assert len(searched) == 7  # 3 position levels, 4 feature-space receptive fields
+        for x, k in searched:
+            reference, ours = _both_rankings(x, k)
+            _assert_equal_up_to_float32_near_ties(x, reference, ours)
+            total += reference.numel()
+            equal += int((ours == reference).sum())
+            rows += reference.shape[0] * reference.shape[1]
+            rows_equal += int((ours == reference).all(-1).sum())
+    print(f"recorded clouds: {equal}/{total} neighbour entries, {rows_equal}/{rows} rows equal")
+    assert equal / total > 0.999

@@ -8,6 +8,9 @@ Two things differ from CPU:
   left to the indexing kernels' own device asserts. On CPU a bad input keeps raising
   ``ValueError`` at once. Inside ``torch.compile`` the checks run on the device too, so the
   graph needs no break.
+- **Chunks from free memory.** Where the PyTorch path splits a large temporary into chunks, a chunk
+  may take a quarter of the device's free memory (``torch.cuda.mem_get_info``), so at the batch
+  sizes of training every loop runs once; see :func:`temporary_bytes`.
 - **Neighbour ranking in float32.** Consumer GPUs run float64 at 1/32 to 1/64 of the float32 rate;
   :mod:`hspose.ops.knn` ranks in float32 there and re-ranks near-ties exactly (see
   :func:`hspose.ops.knn.knn_indices`). CPU and exported graphs rank in float64, as their parity
@@ -26,7 +29,14 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 
-__all__ = ["emulated", "is_accelerated", "device_checks", "float32_ranking"]
+__all__ = ["emulated", "is_accelerated", "device_checks", "float32_ranking", "temporary_bytes", "CPU_TEMPORARY_BYTES"]
+
+# What one chunked temporary of the PyTorch operator path may take on CPU and inside torch.compile
+# (where the free memory cannot be read while tracing): the largest product of a D0 training step at
+# batch 16 (conv1's (B·N, k, S·C) float32 response, 590 MB) fits in one chunk.
+CPU_TEMPORARY_BYTES = 1 << 30
+# The smallest budget on a GPU whatever its free memory says (a chunk must hold a few rows).
+MIN_TEMPORARY_BYTES = 64 << 20
 
 _state = threading.local()
 
@@ -55,3 +65,16 @@ def device_checks(tensor: Tensor) -> bool:
 def float32_ranking(tensor: Tensor) -> bool:
     """Whether neighbour searches over ``tensor`` rank in float32 (accelerators, not exported graphs)."""
     return is_accelerated(tensor) and not torch.compiler.is_exporting()
+
+
+def temporary_bytes(device: torch.device) -> int:
+    """Bytes that one chunk of a temporary of the PyTorch operator path may take on ``device``.
+
+    CUDA: a quarter of the free memory at the call (the rest is left to the activations the
+    backward keeps and to the allocator's fragmentation), at least 64 MiB. CPU, other devices and
+    ``torch.compile``: :data:`CPU_TEMPORARY_BYTES`.
+    """
+    if device.type == "cuda" and not torch.compiler.is_compiling():
+        free, _ = torch.cuda.mem_get_info(device)
+        return max(MIN_TEMPORARY_BYTES, free // 4)
+    return CPU_TEMPORARY_BYTES

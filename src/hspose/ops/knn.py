@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.ops import native
+from hspose.ops import accelerator, native
 
 __all__ = ["squared_distances", "knn_indices", "knn_gather", "nearest_index"]
 
@@ -64,7 +64,59 @@ def _native_select(x: Tensor, y: Tensor | None, k: int) -> Tensor:
     return native.knn_select(torch.bmm(x, y.transpose(1, 2)), xx, column, k, exclude_self)
 
 
-def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
+# Candidates the float32 pass keeps beyond k for the exact re-ranking (accelerators): a neighbour of
+# the float64 ranking is lost only when more than this many others lie within the float32 pass's
+# rounding of the k-th distance.
+RERANK_EXTRA = 8
+
+
+def _float32_candidates(x: Tensor, y: Tensor, count: int, exclude_self: bool) -> Tensor:
+    """(B, N, count) indices of the smallest float32 expansion distances; equal ones by index.
+
+    A stable sort, not top-k: exact float32 ties (duplicated points, zero features) keep the
+    lower index, as the float64 ranking does, where a top-k picks among them arbitrarily.
+    """
+    with torch.autocast(x.device.type, enabled=False):  # a bfloat16 expansion would rank nothing
+        x, y = x.float(), y.float()
+        distance = torch.baddbmm((x * x).sum(-1).unsqueeze(-1) + (y * y).sum(-1).unsqueeze(1), x, y.transpose(1, 2),
+                                 alpha=-2.0)
+    if exclude_self:
+        distance.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
+    return distance.argsort(dim=-1, stable=True)[..., :count]
+
+
+def _reranked(x: Tensor, y: Tensor | None, k: int, exclude_self: bool) -> Tensor:
+    """The float64 ranking of :func:`_ranking_distances` over float32 candidates: (B, N, k) indices.
+
+    The float32 pass keeps k + RERANK_EXTRA candidates per row; their float64 ranking values
+    (|x_i|² + |y_j|² + j·step − 2 x_i·y_j, formed elementwise from the gathered candidates: no
+    float64 matrix product) order them, exact ties by index. The result is the float64 ranking's
+    unless more than RERANK_EXTRA non-neighbours lie within the float32 rounding of the k-th
+    distance; then a neighbour may be swapped for one tied with it to that rounding (measured on
+    recorded, quantised and tiled clouds in tests/ops/test_knn.py).
+    """
+    y_given = x if y is None else y
+    count = min(k + RERANK_EXTRA, y_given.shape[1] - int(exclude_self))
+    candidates = _float32_candidates(x, y_given, count, exclude_self)
+    x64, y64, xx, column = _ranking_terms(x, y)
+    batch = torch.arange(x.shape[0], device=x.device).view(-1, 1, 1)
+    inner = (y64[batch, candidates] * x64.unsqueeze(2)).sum(-1)  # (B, N, count)
+    value = (xx.unsqueeze(-1) + column[batch, candidates]) - 2.0 * inner
+    order = value.topk(k, dim=-1, largest=False, sorted=True).indices
+    return candidates.gather(-1, order)
+
+
+def _clouds_per_chunk(points: Tensor, k: int, chunk_size: int | None) -> int:
+    if chunk_size is not None:
+        return chunk_size
+    if not accelerator.is_accelerated(points):
+        return 4  # CPU: small blocks keep the (N, N) matrix in cache
+    n, d = points.shape[1:]
+    per_cloud = n * n * 4 + n * (k + RERANK_EXTRA) * d * 8 * 2  # float32 distances, float64 candidates
+    return max(1, accelerator.temporary_bytes(points.device) // per_cloud)
+
+
+def knn_indices(points: Tensor, k: int, chunk_size: int | None = None) -> Tensor:
     """Indices of the k nearest neighbours of each point, the point itself excluded.
 
     Self is excluded by index (never a candidate), not by dropping rank 0 as the
@@ -72,10 +124,15 @@ def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
     clouds, or bit-identical pooled features) a duplicate of point i is at distance 0 and is
     returned as one of its neighbours, while i itself never is.
 
+    On CPU and in exported graphs the ranking is float64 (:func:`_ranking_distances`); on an
+    accelerator (:mod:`hspose.ops.accelerator`) float32 inputs are ranked by a float32 pass and an
+    exact re-ranking of its best candidates (:func:`_reranked`).
+
     Args:
         points: (B, N, D) positions or features.
         k: neighbours per point, 1 <= k < N.
-        chunk_size: clouds per distance block; small blocks keep the (N, N) matrix in cache.
+        chunk_size: clouds per distance block; default 4 on CPU (the (N, N) matrix stays in cache),
+            on an accelerator as many as the device's budget for one temporary holds.
     Returns:
         (B, N, k) long; ``points[b, idx[b, i, j]]`` is the j-th nearest neighbour of ``points[b, i]``.
     """
@@ -84,21 +141,32 @@ def knn_indices(points: Tensor, k: int, chunk_size: int = 4) -> Tensor:
     n = points.shape[1]
     if not 1 <= k < n:
         raise ValueError(f"need 1 <= k < N for a self-excluding kNN, got k={k}, N={n}")
-    eye = torch.eye(n, dtype=torch.bool, device=points.device)
     if torch.compiler.is_exporting():
         # A Python loop over batch chunks would fix the batch size of an exported graph.
+        eye = torch.eye(n, dtype=torch.bool, device=points.device)
         distance = _ranking_distances(points).masked_fill(eye, float("inf"))
         return distance.topk(k, dim=-1, largest=False, sorted=True).indices
     use_native = native.supports(points) and k <= 256
+    use_float32 = not use_native and _float32_ranking(points)
+    step = _clouds_per_chunk(points, k, chunk_size)
+    eye = None if use_native or use_float32 else torch.eye(n, dtype=torch.bool, device=points.device)
     out = []
-    for start in range(0, points.shape[0], chunk_size):
+    for start in range(0, points.shape[0], step):
+        chunk = points[start:start + step]
         if use_native:
-            out.append(_native_select(points[start:start + chunk_size], None, k))
-            continue
-        distance = _ranking_distances(points[start:start + chunk_size])
-        distance.masked_fill_(eye, float("inf"))
-        out.append(distance.topk(k, dim=-1, largest=False, sorted=True).indices)
-    return torch.cat(out, dim=0)
+            out.append(_native_select(chunk, None, k))
+        elif use_float32:
+            out.append(_reranked(chunk, None, k, exclude_self=True))
+        else:
+            distance = _ranking_distances(chunk)
+            distance.masked_fill_(eye, float("inf"))
+            out.append(distance.topk(k, dim=-1, largest=False, sorted=True).indices)
+    return out[0] if len(out) == 1 else torch.cat(out, dim=0)
+
+
+def _float32_ranking(points: Tensor) -> bool:
+    """Float32 ranking: on an accelerator, for inputs of float32 or narrower (float64 stays float64)."""
+    return accelerator.float32_ranking(points) and points.dtype != torch.float64
 
 
 def knn_gather(features: Tensor, idx: Tensor) -> Tensor:
@@ -111,4 +179,6 @@ def nearest_index(target: Tensor, source: Tensor) -> Tensor:
     """For each target point the index of its nearest source point: (B, N1, 3), (B, N2, 3) → (B, N1)."""
     if native.supports(target, source):
         return _native_select(target, source, 1).squeeze(-1)
+    if not torch.compiler.is_exporting() and _float32_ranking(target):
+        return _reranked(target, source, 1, exclude_self=False).squeeze(-1)
     return _ranking_distances(target, source).argmin(dim=-1)

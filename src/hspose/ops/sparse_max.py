@@ -27,17 +27,28 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.ops import native
+from hspose.ops import accelerator, native
 
 __all__ = ["kernel_response_max", "gather_max", "flat_rows"]
 
-# Floats per chunk of the (rows, k, C) product: the product and the gathered rows (2 MB each) stay in
-# the L2 caches of two cores, and the Python loop over chunks costs little.
-CHUNK_FLOATS = 1 << 19
+# On CPU, floats per chunk of the (rows, k, C) product: the product and the gathered rows (2 MB each)
+# stay in the L2 caches of two cores, and the Python loop over chunks costs little.
+CACHE_FLOATS = 1 << 19
+# A fixed number of floats per chunk for every device (tests set it to force ragged chunks); None:
+# CACHE_FLOATS on CPU, and under the accelerator rules the device's budget for one temporary
+# (hspose.ops.accelerator.temporary_bytes), where every chunk is a launch of each of its operators.
+CHUNK_FLOATS: int | None = None
 
 
-def _rows_per_chunk(k: int, channels: int) -> int:
-    return max(1, CHUNK_FLOATS // (k * channels))
+def _rows_per_chunk(k: int, channels: int, like: Tensor, temporaries: int = 2) -> int:
+    """Rows of a chunk whose ``temporaries`` tensors of (rows, k, channels) elements fit the budget."""
+    if CHUNK_FLOATS is not None:
+        floats = CHUNK_FLOATS
+    elif accelerator.is_accelerated(like):
+        floats = accelerator.temporary_bytes(like.device) // (temporaries * like.element_size())
+    else:
+        floats = CACHE_FLOATS
+    return max(1, floats // (k * channels))
 
 
 def flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
@@ -74,7 +85,7 @@ def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor,
         return native.response_forward(directions, kernel.contiguous(), flat_neighbors, support, keep_winner)
     rows, k, _ = directions.shape
     sc = kernel.shape[1]
-    step = _rows_per_chunk(k, sc)
+    step = _rows_per_chunk(k, sc, directions)
     out = directions.new_empty(rows, sc)
     winner = torch.empty(rows, sc, dtype=torch.uint8, device=directions.device) if keep_winner else None
     with torch.no_grad():
@@ -114,7 +125,7 @@ class _KernelResponseMax(torch.autograd.Function):
         rows, k, _ = directions.shape
         sc = kernel.shape[1]
         # The backward's temporaries are (rows, S·C), k times smaller than the forward's product.
-        step = _rows_per_chunk(1, 2 * sc)
+        step = _rows_per_chunk(1, 2 * sc, directions, temporaries=6)
         grad_kernel = torch.zeros_like(kernel) if ctx.needs_input_grad[1] else None
         grad_support = torch.zeros_like(support) if want_support else None
         grad_out = grad_out.contiguous()
@@ -173,7 +184,7 @@ def _gather_max_chunks(features: Tensor, flat_neighbors: Tensor, keep_winner: bo
         return native.gather_max_forward(features, flat_neighbors, keep_winner)
     rows, k = flat_neighbors.shape
     c = features.shape[1]
-    step = _rows_per_chunk(k, c)
+    step = _rows_per_chunk(k, c, features)
     out = features.new_empty(rows, c)
     winner = torch.empty(rows, c, dtype=torch.uint8, device=features.device) if keep_winner else None
     with torch.no_grad():
