@@ -177,10 +177,10 @@ def test_float32_ranking_on_tied_millimetre_clouds_differs_only_at_near_ties(see
 def test_float32_ranking_on_the_recorded_clouds_and_their_features():
     """Every search of a D0 forward on the recorded parity clouds (positions and the features RF-F
     searches), ranked both ways."""
-    from parity_data import load_case
-
     from hspose import HSPose, HSPoseConfig
     from hspose.model import neighborhoods
+
+    from parity_data import load_case
 
     searched = []
 
