@@ -54,3 +54,38 @@ def test_training_mode_is_the_plain_composition():
     ref = batch_norm_relu(ref_norm, linear(x))
     assert torch.equal(ours, ref)
     assert torch.equal(norm.running_mean, ref_norm.running_mean)  # batch statistics were used and tracked
+
+
+def test_the_kept_fold_follows_every_change_of_the_layers():
+    g = torch.Generator().manual_seed(3)
+    linear, norm = nn.Linear(5, 7).double().eval(), _norm(7, g).eval()
+    x = torch.randn(2, 6, 5, generator=g, dtype=torch.float64)
+
+    def check():
+        with torch.no_grad():
+            ours = linear_batch_norm_relu(linear, norm, x)
+            ref = batch_norm_relu(norm, linear(x))
+        torch.testing.assert_close(ours, ref, rtol=1e-12, atol=1e-12)
+
+    check()
+    first = norm._folded_cache[1][0]
+    check()
+    assert norm._folded_cache[1][0] is first  # reused while nothing changed
+    with torch.no_grad():
+        linear.weight.mul_(2.0)  # an optimiser step, in place
+    check()
+    with torch.no_grad():
+        norm.running_var.add_(1.0)
+    check()
+    norm.load_state_dict(_norm(7, torch.Generator().manual_seed(4)).state_dict())
+    check()
+    linear.weight = nn.Parameter(torch.randn(7, 5, generator=g, dtype=torch.float64))  # a new tensor
+    check()
+    with torch.inference_mode():
+        ours = linear_batch_norm_relu(linear, norm, x)
+    torch.testing.assert_close(ours, batch_norm_relu(norm, linear(x)).detach(), rtol=1e-12, atol=1e-12)
+    # With gradients nothing is kept: the fold is part of the graph.
+    weight = nn.Parameter(linear.weight.detach().clone())
+    linear.weight = weight
+    linear_batch_norm_relu(linear, norm, x).sum().backward()
+    assert weight.grad is not None

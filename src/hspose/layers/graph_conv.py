@@ -14,10 +14,9 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hspose.ops.graph import neighbor_directions
+from hspose.ops.graph import neighbor_directions, unit_vectors
 from hspose.ops.knn import knn_gather
 from hspose.ops.sparse_max import flat_rows, kernel_response_max
 
@@ -101,7 +100,7 @@ class SurfaceConv3d(nn.Module):
         """points (B, N, 3), neighbors (B, N, k) → (B, N, C)."""
         return graph_conv_response(
             neighbor_directions(points, neighbors),
-            F.normalize(self.directions, dim=0),
+            unit_vectors(self.directions, dim=0),
             neighbors,
             self.num_supports,
             self.support_reduction,
@@ -138,7 +137,7 @@ class GraphConv3d(nn.Module):
         center, support = transformed.split([self.out_channels, transformed.shape[-1] - self.out_channels], -1)
         return center + graph_conv_response(
             neighbor_directions(points, neighbors),
-            F.normalize(self.directions, dim=0),
+            unit_vectors(self.directions, dim=0),
             neighbors,
             self.num_supports,
             self.support_reduction,

@@ -25,16 +25,8 @@ def batch_norm_relu(norm: nn.BatchNorm1d, x: Tensor, relu: bool = True) -> Tenso
     return x.relu_() if relu else x
 
 
-def linear_batch_norm_relu(linear: nn.Linear | SplitLinear, norm: nn.BatchNorm1d, x, relu: bool = True) -> Tensor:
-    """``batch_norm_relu(norm, linear(x), relu)``; in evaluation the BatchNorm is folded into the linear.
-
-    With running statistics BatchNorm is the per-channel affine map y ↦ a·y + c, so
-    a·(W x + b) + c = (a·W) x + (a·b + c): one (out, in) rescaling of the weight replaces a pass
-    over the (B·N, out) activations. Same numbers up to float rounding. In training (batch
-    statistics) the layers run as they are.
-    """
-    if norm.training or norm.running_mean is None:
-        return batch_norm_relu(norm, linear(x), relu)
+def _folded(linear: nn.Linear | SplitLinear, norm: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
+    """(a·W, a·b + c) of the running statistics."""
     scale = torch.rsqrt(norm.running_var + norm.eps)
     if norm.weight is not None:
         scale = scale * norm.weight
@@ -43,6 +35,40 @@ def linear_batch_norm_relu(linear: nn.Linear | SplitLinear, norm: nn.BatchNorm1d
         shift = shift + norm.bias
     weight = linear.weight * scale.unsqueeze(1)
     bias = shift if linear.bias is None else linear.bias * scale + shift
+    return weight, bias
+
+
+def _fold_key(linear: nn.Linear | SplitLinear, norm: nn.BatchNorm1d) -> tuple | None:
+    """What the fold depends on: each tensor's storage and in-place version (an optimiser step,
+    ``load_state_dict`` or ``.to()`` changes one), and eps; None where it cannot be read."""
+    tensors = (linear.weight, linear.bias, norm.running_mean, norm.running_var, norm.weight, norm.bias)
+    try:
+        return (norm.eps, *((None, 0) if t is None else (t.data_ptr(), t._version, t.device) for t in tensors))
+    except RuntimeError:  # inference tensors keep no version counter
+        return None
+
+
+def linear_batch_norm_relu(linear: nn.Linear | SplitLinear, norm: nn.BatchNorm1d, x, relu: bool = True) -> Tensor:
+    """``batch_norm_relu(norm, linear(x), relu)``; in evaluation the BatchNorm is folded into the linear.
+
+    With running statistics BatchNorm is the per-channel affine map y ↦ a·y + c, so
+    a·(W x + b) + c = (a·W) x + (a·b + c): one (out, in) rescaling of the weight replaces a pass
+    over the (B·N, out) activations. Same numbers up to float rounding. In training (batch
+    statistics) the layers run as they are. Without gradients the folded weight is kept on the
+    BatchNorm module and reused while its inputs are unchanged (eight small operators less per
+    layer and call: on a GPU, launches).
+    """
+    if norm.training or norm.running_mean is None:
+        norm.__dict__.pop("_folded_cache", None)  # training changes what it was folded from
+        return batch_norm_relu(norm, linear(x), relu)
+    key = None if torch.is_grad_enabled() or torch.compiler.is_compiling() else _fold_key(linear, norm)
+    cached = getattr(norm, "_folded_cache", None)
+    if key is not None and cached is not None and cached[0] == key:
+        weight, bias = cached[1]
+    else:
+        weight, bias = _folded(linear, norm)
+        if key is not None:
+            object.__setattr__(norm, "_folded_cache", (key, (weight, bias)))  # not a buffer: never saved
     if isinstance(linear, SplitLinear):
         return linear(x, weight, bias, relu=relu)  # the ReLU within its closing sum's pass
     y = F.linear(x, weight, bias)

@@ -97,12 +97,12 @@ class SplitLinear(nn.Module):
             x = features[0] if len(features) == 1 else torch.cat(features, dim=-1)
             w = weights[0] if len(weights) == 1 else torch.cat(weights, dim=1)
             if key == "object":
-                product = x @ w.T  # (B, out)
+                product = F.linear(x, w)  # (B, out)
                 per_object = product if per_object is None else product + per_object
             elif key == "point":
-                out = x @ w.T
+                out = F.linear(x, w)
             else:
-                coarse.append((x @ w.T, index))
+                coarse.append((F.linear(x, w), index))
         # In-place sums: ``out`` is always a fresh product or gather, which no backward reads, so
         # the (B, N, out) result is written once (one pass for all terms without gradients).
         if out is None:

@@ -70,7 +70,7 @@ class Neighborhoods:
         if level not in self._position:
             width = max(self.position_widths[level], k)
             with torch.no_grad():
-                self._position[level] = knn_indices(points.detach(), width)
+                self._position[level] = knn_indices(points, width)  # no_grad: no detach needed
         return self._position[level][..., :k]
 
     def features(self, tag: str, features: Tensor, k: int) -> Tensor:
@@ -79,7 +79,7 @@ class Neighborhoods:
         if idx is not None:
             return idx
         with torch.no_grad():
-            return knn_indices(features.detach(), k)
+            return knn_indices(features, k)
 
     def keep(self, tag: str, num_kept: int, sample: Callable[[], Tensor], num_points: int | None = None) -> Tensor:
         """(num_kept,) pooling keep-set among ``num_points`` (default: the finest level's size):
@@ -93,4 +93,4 @@ class Neighborhoods:
         if idx is not None:
             return idx
         with torch.no_grad():
-            return nearest_index(target.detach(), source.detach())
+            return nearest_index(target, source)

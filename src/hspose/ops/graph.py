@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from hspose.ops import native
 from hspose.ops.knn import knn_gather
 from hspose.ops.sparse_max import flat_rows, gather_max
 
-__all__ = ["cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample", "graph_max_pool",
-           "upsample_nearest", "add_upsampled_", "add_parts_"]
+__all__ = ["unit_vectors", "cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample",
+           "graph_max_pool", "upsample_nearest", "add_upsampled_", "add_parts_"]
+
+
+def unit_vectors(x: Tensor, dim: int = -1, eps: float = 1e-12) -> Tensor:
+    """``F.normalize(x, dim=dim, eps=eps)``, the same numbers in one operator fewer (no expand_as)."""
+    return x / torch.linalg.vector_norm(x, dim=dim, keepdim=True).clamp_min(eps)
 
 
 def cloud_centroid(points: Tensor) -> Tensor:
@@ -32,7 +36,7 @@ def neighbor_directions(points: Tensor, idx: Tensor) -> Tensor:
     A neighbour at the same position (tiled duplicates) gives the zero vector, which the 3D-GC
     kernel turns into a zero response, as in the official code.
     """
-    return F.normalize(knn_gather(points, idx) - points.unsqueeze(2), dim=-1)
+    return unit_vectors(knn_gather(points, idx) - points.unsqueeze(2))
 
 
 def neighborhood_max(features: Tensor, idx: Tensor) -> Tensor:

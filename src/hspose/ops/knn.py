@@ -70,40 +70,44 @@ def _native_select(x: Tensor, y: Tensor | None, k: int) -> Tensor:
 RERANK_EXTRA = 8
 
 
-def _float32_candidates(x: Tensor, y: Tensor, count: int, exclude_self: bool) -> Tensor:
-    """(B, N, count) indices of the smallest float32 expansion distances; equal ones by index.
+def _reranked(x: Tensor, y: Tensor | None, k: int, exclude_self: bool) -> Tensor:
+    """The neighbour ranking of a float32 pass and an exact pass over its best candidates: (B, N, k).
 
-    A stable sort, not top-k: exact float32 ties (duplicated points, zero features) keep the
-    lower index, as the float64 ranking does, where a top-k picks among them arbitrarily.
+    1. Float32 expansion distances |x|² + |y|² − 2 x·y (one GEMM), in a stable order: the
+       k + RERANK_EXTRA smallest are the candidates, exact float32 ties by index.
+    2. Their squared distances in float64, Σ_d (y_d − x_d)², formed elementwise from the gathered
+       candidates (no float64 matrix product), plus the index tie-break j·step of
+       :func:`_ranking_terms`.
+
+    The result is the float64 ranking's unless more than RERANK_EXTRA non-neighbours lie within the
+    float32 pass's rounding of the k-th distance: a neighbour may then be swapped for one tied with
+    it to that rounding. Measured on recorded, quantised and tiled clouds in tests/ops/test_knn.py.
     """
+    m = (x if y is None else y).shape[1]
+    self_search = y is None
+    count = min(k + RERANK_EXTRA, m - int(exclude_self))
     with torch.autocast(x.device.type, enabled=False):  # a bfloat16 expansion would rank nothing
-        x, y = x.float(), y.float()
-        distance = torch.baddbmm((x * x).sum(-1).unsqueeze(-1) + (y * y).sum(-1).unsqueeze(1), x, y.transpose(1, 2),
-                                 alpha=-2.0)
+        x = x if x.dtype == torch.float32 else x.float()
+        xx = (x * x).sum(-1).unsqueeze(-1)  # (B, N, 1)
+        if y is None:
+            y, yy = x, xx.transpose(1, 2)
+        else:
+            y = y if y.dtype == torch.float32 else y.float()
+            yy = (y * y).sum(-1).unsqueeze(1)  # (B, 1, M)
+        distance = torch.baddbmm(xx + yy, x, y.transpose(1, 2), alpha=-2.0)
     if exclude_self:
         distance.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
-    return distance.argsort(dim=-1, stable=True)[..., :count]
-
-
-def _reranked(x: Tensor, y: Tensor | None, k: int, exclude_self: bool) -> Tensor:
-    """The float64 ranking of :func:`_ranking_distances` over float32 candidates: (B, N, k) indices.
-
-    The float32 pass keeps k + RERANK_EXTRA candidates per row; their float64 ranking values
-    (|x_i|² + |y_j|² + j·step − 2 x_i·y_j, formed elementwise from the gathered candidates: no
-    float64 matrix product) order them, exact ties by index. The result is the float64 ranking's
-    unless more than RERANK_EXTRA non-neighbours lie within the float32 rounding of the k-th
-    distance; then a neighbour may be swapped for one tied with it to that rounding (measured on
-    recorded, quantised and tiled clouds in tests/ops/test_knn.py).
-    """
-    y_given = x if y is None else y
-    count = min(k + RERANK_EXTRA, y_given.shape[1] - int(exclude_self))
-    candidates = _float32_candidates(x, y_given, count, exclude_self)
-    x64, y64, xx, column = _ranking_terms(x, y)
-    batch = torch.arange(x.shape[0], device=x.device).view(-1, 1, 1)
-    inner = (y64[batch, candidates] * x64.unsqueeze(2)).sum(-1)  # (B, N, count)
-    value = (xx.unsqueeze(-1) + column[batch, candidates]) - 2.0 * inner
-    order = value.topk(k, dim=-1, largest=False, sorted=True).indices
-    return candidates.gather(-1, order)
+    candidates = distance.argsort(dim=-1, stable=True)[..., :count]
+    # float32 values are exact in float64, and so are their differences: the squares round once.
+    value = (knn_gather(y, candidates).double() - x.unsqueeze(2)).square_().sum(-1)
+    # The float64 ranking's index tie-break (_ranking_terms), its step from the float32 norms
+    # (1e-38, not 1e-300: the floor of a float32 step for all-zero sets).
+    if self_search:
+        step = xx.amax(1, keepdim=True).mul_(2e-13)
+    else:
+        step = xx.amax(1, keepdim=True).add_(yy.amax(2, keepdim=True)).mul_(1e-13)
+    value.add_(candidates * step.add_(1e-38))
+    return candidates.gather(-1, value.topk(k, dim=-1, largest=False, sorted=True).indices)
 
 
 def _clouds_per_chunk(points: Tensor, k: int, chunk_size: int | None) -> int:

@@ -55,16 +55,21 @@ def flat_rows(neighbors: Tensor, num_source: int) -> Tensor:
     """(B, N, k) or (B, N) indices into per-cloud rows → (B·N, k) or (B·N,) indices into the
     flattened (B·M) rows."""
     b = neighbors.shape[0]
-    offsets = torch.arange(b, device=neighbors.device).view(b, *([1] * (neighbors.dim() - 1))) * num_source
-    return (neighbors + offsets).reshape(-1, *neighbors.shape[2:])
+    offsets = torch.arange(0, b * num_source, num_source, device=neighbors.device)
+    return (neighbors + offsets.view(b, *([1] * (neighbors.dim() - 1)))).reshape(-1, *neighbors.shape[2:])
 
 
 def _max_and_winner(x: Tensor) -> tuple[Tensor, Tensor]:
     """(r, k, C) → max over k (r, C) and the first maximal k (r, C) uint8.
 
-    The same as ``x.max(dim=1)`` but 2.5× faster on CPU: ``amax`` and a byte-wide ``amax`` over
-    the equality mask weighted k, k−1, …, 1 are vectorised, the indexed max is not.
+    Under the accelerator rules ``x.max(dim=1)`` (one reduction returning the first maximal index;
+    two launches where the CPU form below takes eight). On CPU the same result 2.5× faster:
+    ``amax`` and a byte-wide ``amax`` over the equality mask weighted k, k−1, …, 1 are vectorised,
+    the indexed max is not.
     """
+    if accelerator.is_accelerated(x):
+        value, index = x.max(dim=1)
+        return value, index.to(torch.uint8)
     k = x.shape[1]
     value = x.amax(dim=1)
     weights = torch.arange(k, 0, -1, dtype=torch.uint8, device=x.device).view(1, k, 1)
@@ -72,6 +77,17 @@ def _max_and_winner(x: Tensor) -> tuple[Tensor, Tensor]:
     # A NaN row matches nowhere (first = 0): clamp so the backward's gather stays in range and
     # the NaN propagates as a value instead of an index error.
     return value, (k - first).clamp_(max=k - 1)
+
+
+def _by_chunks(rows: int, step: int, chunk, *row_tensors: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """``chunk(*row_tensors)`` → (out, winner or None), over row chunks of ``step`` concatenated; one
+    call without slicing when one chunk holds every row (the accelerator budget's usual case)."""
+    if step >= rows:
+        return chunk(*row_tensors)
+    parts = [chunk(*(None if t is None else t[start:start + step] for t in row_tensors))
+             for start in range(0, rows, step)]
+    out = torch.cat([p[0] for p in parts])
+    return out, None if parts[0][1] is None else torch.cat([p[1] for p in parts])
 
 
 def _needs_grad(*tensors: Tensor | None) -> bool:
@@ -84,20 +100,16 @@ def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor,
     if native.supports(directions, kernel, support):
         return native.response_forward(directions, kernel.contiguous(), flat_neighbors, support, keep_winner)
     rows, k, _ = directions.shape
-    sc = kernel.shape[1]
-    step = _rows_per_chunk(k, sc, directions)
-    out = directions.new_empty(rows, sc)
-    winner = torch.empty(rows, sc, dtype=torch.uint8, device=directions.device) if keep_winner else None
+    step = _rows_per_chunk(k, kernel.shape[1], directions)
+
+    def chunk(d: Tensor, neighbors: Tensor) -> tuple[Tensor, Tensor | None]:
+        theta = d @ kernel  # (r, k, S·C)
+        if support is not None:
+            theta.relu_().mul_(support.index_select(0, neighbors.reshape(-1)).view_as(theta))
+        return _max_and_winner(theta) if keep_winner else (theta.amax(dim=1), None)
+
     with torch.no_grad():
-        for start in range(0, rows, step):
-            stop = min(start + step, rows)
-            theta = directions[start:stop] @ kernel  # (r, k, S·C)
-            if support is not None:
-                theta.relu_().mul_(support.index_select(0, flat_neighbors[start:stop].reshape(-1)).view_as(theta))
-            if keep_winner:
-                out[start:stop], winner[start:stop] = _max_and_winner(theta)
-            else:
-                torch.amax(theta, dim=1, out=out[start:stop])
+        out, winner = _by_chunks(rows, step, chunk, directions, flat_neighbors)
     if support is None:
         # Surface layer: relu is monotone, so max_j relu(d_j·K) = relu(max_j d_j·K) — one relu per
         # output instead of one per neighbour. A winner whose value is ≤ 0 gets no gradient either way.
@@ -124,29 +136,33 @@ class _KernelResponseMax(torch.autograd.Function):
             return None, grad_kernel, None, grad_support
         rows, k, _ = directions.shape
         sc = kernel.shape[1]
-        # The backward's temporaries are (rows, S·C), k times smaller than the forward's product.
-        step = _rows_per_chunk(1, 2 * sc, directions, temporaries=6)
-        grad_kernel = torch.zeros_like(kernel) if ctx.needs_input_grad[1] else None
+        want_kernel = ctx.needs_input_grad[1]
+        # The backward's temporaries are (rows, S·C) and (rows, S·C, 3), k times smaller than the
+        # forward's product.
+        step = _rows_per_chunk(1, 2 * sc, directions, temporaries=7)
         grad_support = torch.zeros_like(support) if want_support else None
         grad_out = grad_out.contiguous()
+        kernel_t = kernel.t()  # (S·C, 3)
+        partials = []
         for start in range(0, rows, step):
             stop = min(start + step, rows)
-            j = winner[start:stop].long()  # (r, S·C) winning neighbour
-            d = directions[start:stop]
-            # The winning direction per output element, one coordinate at a time: (r, S·C) each.
-            dx, dy, dz = (d[..., c].gather(1, j) for c in range(3))
-            pre = dx * kernel[0] + dy * kernel[1] + dz * kernel[2]
-            g = grad_out[start:stop]
+            whole = start == 0 and stop == rows
+            j = (winner if whole else winner[start:stop]).long()  # (r, S·C) winning neighbour
+            d = directions if whole else directions[start:stop]
+            # The winning direction of each output element: (r, S·C, 3).
+            won = d.gather(1, j.unsqueeze(-1).expand(-1, -1, 3))
+            pre = (won * kernel_t).sum(-1)
+            g = grad_out if whole else grad_out[start:stop]
             if ctx.has_support:
-                source = flat_neighbors[start:stop].gather(1, j)  # (r, S·C) winning source row
+                source = (flat_neighbors if whole else flat_neighbors[start:stop]).gather(1, j)  # winning row
                 if want_support:
                     grad_support.scatter_add_(0, source, (g * torch.relu(pre)).to(grad_support.dtype))
                 g = g * support.gather(0, source)
-            if grad_kernel is not None:
-                g = g * (pre > 0)
-                grad_kernel[0] += (g * dx).sum(0)
-                grad_kernel[1] += (g * dy).sum(0)
-                grad_kernel[2] += (g * dz).sum(0)
+            if want_kernel:
+                partials.append((g * (pre > 0)).unsqueeze(-1).mul(won).sum(0))  # (S·C, 3)
+        grad_kernel = None
+        if want_kernel:
+            grad_kernel = (partials[0] if len(partials) == 1 else torch.stack(partials).sum(0)).t()
         return None, grad_kernel, None, grad_support
 
 
@@ -184,18 +200,13 @@ def _gather_max_chunks(features: Tensor, flat_neighbors: Tensor, keep_winner: bo
         return native.gather_max_forward(features, flat_neighbors, keep_winner)
     rows, k = flat_neighbors.shape
     c = features.shape[1]
-    step = _rows_per_chunk(k, c, features)
-    out = features.new_empty(rows, c)
-    winner = torch.empty(rows, c, dtype=torch.uint8, device=features.device) if keep_winner else None
+
+    def chunk(neighbors: Tensor) -> tuple[Tensor, Tensor | None]:
+        gathered = features.index_select(0, neighbors.reshape(-1)).view(neighbors.shape[0], k, c)
+        return _max_and_winner(gathered) if keep_winner else (gathered.amax(dim=1), None)
+
     with torch.no_grad():
-        for start in range(0, rows, step):
-            stop = min(start + step, rows)
-            gathered = features.index_select(0, flat_neighbors[start:stop].reshape(-1)).view(stop - start, k, c)
-            if keep_winner:
-                out[start:stop], winner[start:stop] = _max_and_winner(gathered)
-            else:
-                torch.amax(gathered, dim=1, out=out[start:stop])
-    return out, winner
+        return _by_chunks(rows, _rows_per_chunk(k, c, features), chunk, flat_neighbors)
 
 
 class _GatherMax(torch.autograd.Function):
