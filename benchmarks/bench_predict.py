@@ -33,6 +33,7 @@ from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.data.camera import REAL275  # noqa: E402
 from hspose.export import export_onnx  # noqa: E402
 from hspose.inference import PoseEstimator  # noqa: E402
+from hspose.process import configure_process  # noqa: E402
 
 
 def box_scene(height=480, width=640):
@@ -150,7 +151,7 @@ def main():
     parser.add_argument("--detector-repeats", type=int, default=3, help="frames timed with Mask R-CNN")
     parser.add_argument("--camera-only", action="store_true", help="skip the PyTorch vs ONNX Runtime table")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    configure_process(threads=args.threads)  # as `hspose predict` does: heap retention and the thread count
     torch.manual_seed(0)
     model = HSPose(HSPoseConfig.preset(args.preset)).eval()
     depth, masks = box_scene()

@@ -2,13 +2,10 @@
 
 Zheng, Wang, Sun, Navab, Busam, Tombari, "HS-Pose: Hybrid Scope Feature Extraction for
 Category-level Object Pose Estimation", CVPR 2023.
+
+Importing hspose changes no process-wide setting (environment, thread count, allocator); the
+command line applies its own at start, and :mod:`hspose.process` offers them as explicit calls.
 """
-
-import os
-
-# libgomp reads this once, when torch loads its OpenMP runtime; on 2 shared cores its default
-# spin-waiting alone makes a 2-thread forward ~10x slower. setdefault keeps a user's choice.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 

@@ -9,9 +9,11 @@ benchmarks print hspose with and without it (benchmarks/bench_inference.py, benc
 README's Speed tables: D0 batch-32 inference 7.15x against 5.72x, the D0 training step 4.92x
 against 4.51x of the official code).
 
-The cost is that the process keeps its peak heap mapped after the peak has passed. hspose's entry
-points (the CLI, ``train``, ``PoseEstimator``) call :func:`retain_freed_memory`; set
-``HSPOSE_RETAIN_MEMORY=0`` to keep the C library's defaults. Elsewhere (non-glibc) it does nothing.
+The cost is that the process keeps its peak heap mapped after the peak has passed. The command line
+and the ``engine.train.train`` driver call :func:`retain_freed_memory`; the library (importing it,
+constructing a ``PoseEstimator``) never does, so a program embedding hspose calls it itself when it
+wants the same (see :mod:`hspose.process`). Set ``HSPOSE_RETAIN_MEMORY=0`` to keep the C library's
+defaults. Elsewhere (non-glibc) it does nothing.
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import pickle
 import re
 import tempfile
 import time
@@ -27,6 +28,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_write_json",
+    "atomic_write_pickle",
     "file_mode",
     "remove_orphan_temps",
     "parallel_map",
@@ -90,6 +92,12 @@ def atomic_write_text(path: str | os.PathLike, text: str, fsync: bool = True) ->
 def atomic_write_json(path: str | os.PathLike, data, fsync: bool = True, **dumps_options) -> Path:
     """``json.dumps(data, **dumps_options)`` plus a final newline, written atomically."""
     return atomic_write_text(path, json.dumps(data, **dumps_options) + "\n", fsync=fsync)
+
+
+def atomic_write_pickle(path: str | os.PathLike, data, fsync: bool = True,
+                        protocol: int = pickle.HIGHEST_PROTOCOL) -> Path:
+    """``pickle.dump(data, protocol=protocol)`` written atomically."""
+    return atomic_write(path, lambda handle: pickle.dump(data, handle, protocol=protocol), fsync=fsync)
 
 
 def remove_orphan_temps(folder: str | os.PathLike, older_than_s: float = 0.0) -> list[Path]:

@@ -32,11 +32,11 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from hspose.allocator import retain_freed_memory
 from hspose.categories import CATEGORY_NAMES, category_ids
 from hspose.data.camera import CAMERA25, REAL275, Intrinsics
-from hspose.data.preprocess import NUM_POINTS, frame_object_points
+from hspose.data.preprocess import NUM_POINTS, check_depth, frame_object_points
 from hspose.ops.graph import random_subsample
+from hspose.process import torch_threads
 from hspose.seeding import frame_generator
 from hspose.structures import ObjectPose
 
@@ -132,21 +132,6 @@ def resolve_intrinsics(K) -> np.ndarray:
     return K
 
 
-def _check_depth(depth) -> np.ndarray:
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be (H, W), got shape {depth.shape}")
-    if depth.dtype == bool or not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
-        raise ValueError(f"depth must be an integer or float image, got dtype {depth.dtype}")
-    if np.issubdtype(depth.dtype, np.floating):
-        valid = np.isfinite(depth) & (depth > 0)
-    else:
-        valid = depth > 0
-    if not valid.any():
-        raise ValueError("depth has no valid pixel: every value is zero, negative or NaN")
-    return depth
-
-
 def _usable_depth(depth: np.ndarray, depth_scale: float, max_depth: float):
     """``depth`` with saturated and out-of-range pixels set to 0 (missing), and the two masks dropped.
 
@@ -205,15 +190,16 @@ def _check_vector(values, count: int, name: str, width: int | None = None) -> np
 
 
 class _TorchBackend:
-    def __init__(self, model, device):
+    def __init__(self, model, device, threads: int | None = None):
         self.model = model
+        self.threads = threads
         self.device = torch.device(device)
         self.pool_rate = model.config.pool_rate
         self.min_points = model.encoder.min_points()
         self.num_points = None  # any N the model accepts
 
     def __call__(self, points, category, keep1, keep2):
-        with torch.inference_mode():
+        with torch_threads(self.threads), torch.inference_mode():
             out = self.model(torch.from_numpy(points).to(self.device), torch.from_numpy(category).to(self.device),
                              neighbors={"pool1_keep": keep1, "pool2_keep": keep2})
             return tuple(t.float().cpu().numpy() for t in (out.rotation, out.translation, out.size))
@@ -256,7 +242,6 @@ class PoseEstimator:
             raise ValueError(f"min_points must be >= 1, got {min_points}")
         if not np.isfinite(max_depth) or max_depth <= 0:
             raise ValueError(f"max_depth must be a positive number of metres, got {max_depth}")
-        retain_freed_memory()  # big per-frame temporaries reuse mapped pages (hspose.allocator)
         self.max_depth = float(max_depth)
         self.backend = backend
         self.num_points = int(num_points)
@@ -270,24 +255,31 @@ class PoseEstimator:
                         max_depth: float = MAX_DEPTH) -> PoseEstimator:
         """An hspose checkpoint, or an official HS-Pose / GPV-Pose ``model.pth`` (converted on load).
 
-        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given.
+        ``threads``: torch's thread count during each forward, the caller's count restored after it
+        (:func:`hspose.process.torch_threads`); ``None`` runs with the process's count.
         """
         from hspose.checkpoint import load_model
 
-        if threads is not None:
-            torch.set_num_threads(int(threads))
-        return cls.from_model(load_model(path, device), device, num_points, seed, min_points, max_depth)
+        return cls.from_model(load_model(path, device), device, num_points, seed, min_points, max_depth,
+                              threads=threads)
 
     @classmethod
     def from_model(cls, model, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
-                   min_points: int = MIN_POINTS, max_depth: float = MAX_DEPTH) -> PoseEstimator:
-        """Wrap an in-memory :class:`~hspose.model.hspose.HSPose` (put in eval mode on ``device``)."""
-        return cls(_TorchBackend(model.to(device).eval(), device), num_points, seed, min_points, max_depth)
+                   min_points: int = MIN_POINTS, max_depth: float = MAX_DEPTH, *,
+                   threads: int | None = None) -> PoseEstimator:
+        """Wrap an in-memory :class:`~hspose.model.hspose.HSPose` (put in eval mode on ``device``).
+
+        ``threads`` as in :meth:`from_checkpoint`.
+        """
+        return cls(_TorchBackend(model.to(device).eval(), device, threads), num_points, seed, min_points, max_depth)
 
     @classmethod
     def from_onnx(cls, path, seed: int = 0, threads: int | None = None, min_points: int = MIN_POINTS,
                   max_depth: float = MAX_DEPTH) -> PoseEstimator:
-        """An ONNX graph written by ``hspose export`` (run by onnxruntime on CPU)."""
+        """An ONNX graph written by ``hspose export`` (run by onnxruntime on CPU).
+
+        ``threads`` sizes this session's own pool (onnxruntime's, not torch's).
+        """
         backend = _OnnxBackend(path, threads)
         return cls(backend, backend.num_points, seed, min_points, max_depth)
 
@@ -320,7 +312,7 @@ class PoseEstimator:
             first, counted in the skip reason or in ``.warnings``. No objects → empty.
         """
         start = time.perf_counter()
-        depth = _check_depth(depth)
+        depth = check_depth(depth, require_valid=True)
         if not np.isfinite(depth_scale) or depth_scale <= 0:
             raise ValueError(f"depth_scale must be a positive number (depth units per metre), got {depth_scale}")
         K = resolve_intrinsics(K)

@@ -114,7 +114,7 @@ def test_eval_from_gt_masks(prepared_tree):
 def test_eval_from_detections_reports_skips_and_keeps_frame(prepared_tree, tmp_path):
     root = prepared_tree[0]
     from hspose.data.nocs import read_mask
-    from hspose.data.preprocess import bbox_from_mask
+    from hspose.geometry.image_boxes import bbox_from_mask
 
     ids = read_mask(root / "Real" / "test" / "scene_1" / "0000_mask.png")
     masks = np.stack([ids == 1, ids == 2, np.zeros_like(ids, dtype=bool)], -1).astype(np.uint8)

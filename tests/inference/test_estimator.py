@@ -38,7 +38,7 @@ def _write_eval_frame(root, depth, masks, class_ids, scores, bboxes):
 
 def test_estimate_matches_evaluation_path(tmp_path, scene, model_d0):
     """The API and EvalDataset + model on the same frame and seed give identical poses."""
-    from hspose.data.preprocess import bbox_from_mask
+    from hspose.geometry.image_boxes import bbox_from_mask
 
     seed = 5
     bboxes = np.stack([bbox_from_mask(m) for m in scene["masks"]])

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
+from hspose.geometry.image_boxes import box_iou_2d
 from hspose.geometry.rotation import rotation_angle_deg
-from hspose.stream.track import PoseTracker, box_iou, chordal_mean
+from hspose.stream.track import PoseTracker, chordal_mean
 
 
 def angles_deg(a, b) -> np.ndarray:
@@ -20,9 +21,9 @@ def rotation_about(axis, angle):
 
 
 def test_box_iou_against_hand_computed_values():
-    assert box_iou(np.array([0, 0, 10, 10]), np.array([0, 0, 10, 10])) == 1.0
-    assert box_iou(np.array([0, 0, 10, 10]), np.array([0, 5, 10, 15])) == pytest.approx(50 / 150)
-    assert box_iou(np.array([0, 0, 10, 10]), np.array([20, 20, 30, 30])) == 0.0
+    assert box_iou_2d(np.array([0, 0, 10, 10]), np.array([0, 0, 10, 10])) == 1.0
+    assert box_iou_2d(np.array([0, 0, 10, 10]), np.array([0, 5, 10, 15])) == pytest.approx(50 / 150)
+    assert box_iou_2d(np.array([0, 0, 10, 10]), np.array([20, 20, 30, 30])) == 0.0
 
 
 def test_chordal_mean_of_two_rotations_lies_on_their_geodesic():

@@ -40,6 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hspose.process import prefer_passive_wait
+
+    # The entry point, not the library, sets the process's OpenMP policy: before any subcommand
+    # module (or torch) is imported, since libgomp reads it once when it loads.
+    prefer_passive_wait()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -49,9 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0
-    from hspose.allocator import retain_freed_memory
+    from hspose.process import configure_process
 
-    retain_freed_memory()
+    configure_process()  # heap retention (hspose.allocator); a subcommand's --threads sets the count
     from hspose.extras import MissingExtra
 
     try:

@@ -158,8 +158,11 @@ def _estimator(args):
         if not checkpoint.is_file():
             raise FileNotFoundError(f"ONNX model not found: {checkpoint}")
         return PoseEstimator.from_onnx(checkpoint, seed=args.seed, threads=args.threads, max_depth=max_depth)
-    return PoseEstimator.from_checkpoint(checkpoint, device=args.device, seed=args.seed, threads=args.threads,
-                                         max_depth=max_depth)
+    if args.threads is not None:
+        from hspose.process import configure_process
+
+        configure_process(threads=args.threads)  # the command's whole run: detector, preprocessing, network
+    return PoseEstimator.from_checkpoint(checkpoint, device=args.device, seed=args.seed, max_depth=max_depth)
 
 
 def _detector(args):
@@ -197,11 +200,10 @@ def _run_frames(args, estimator, detector) -> int:
 
     from tqdm import tqdm
 
-    from hspose.data.camera import load_depth_input
+    from hspose.data.camera import load_depth_input, read_color
     from hspose.data.layout import natural_key
     from hspose.fileio import atomic_write_json
     from hspose.stream.pipeline import depth_preview, frame_record, overlay, write_png
-    from hspose.stream.sources import read_color
 
     K = _intrinsics(args.intrinsics)
     depth_scale = 1000.0 if args.depth_scale is None else args.depth_scale

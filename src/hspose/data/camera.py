@@ -21,6 +21,7 @@ __all__ = [
     "load_depth",
     "load_depth_input",
     "read_png",
+    "read_color",
     "CAMERA_NO_DEPTH",
     "intrinsics_for",
 ]
@@ -88,6 +89,16 @@ def read_png(path, what: str = "PNG image") -> np.ndarray:
     except (OSError, SyntaxError, ValueError) as error:
         raise ValueError(f"{path}: truncated or corrupt {what} ({error})") from None
     return array
+
+
+def read_color(path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a colour image (grey is repeated, an alpha channel dropped)."""
+    image = read_png(path, "colour image")
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] not in (3, 4) or image.dtype != np.uint8:
+        raise ValueError(f"{path}: colour image must be 8-bit RGB, got {image.shape} {image.dtype}")
+    return np.ascontiguousarray(image[:, :, :3])
 
 
 def decode_depth(array: np.ndarray, where: str = "depth") -> np.ndarray:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from hspose.data.camera import load_depth, read_png
-from hspose.fileio import atomic_write, atomic_write_text
+from hspose.fileio import atomic_write_pickle, atomic_write_text
 from hspose.nocs_label import LABEL_KEYS, TruthRow, label_dict
 
 __all__ = [
@@ -22,7 +22,6 @@ __all__ = [
     "BACKGROUND_ID",
     "LABEL_KEYS",
     "TruthRow",
-    "read_color",
     "read_depth",
     "read_mask",
     "read_coord",
@@ -40,7 +39,6 @@ __all__ = [
     "write_list",
     "read_mug_handle",
     "mug_handle_lookup",
-    "write_pickle",
 ]
 
 BACKGROUND_ID = 255  # mask value of background pixels
@@ -54,16 +52,6 @@ class MetaEntry:
     class_id: int  # 1-based NOCS class, 0 = background / distractor
     model_name: str
     synset: str | None = None
-
-
-def read_color(path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB (a 4th channel, present in some frames, is cut)."""
-    image = read_png(path, "color PNG")
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] < 3:
-        raise ValueError(f"{path}: color image has shape {image.shape}, expected (H, W, 3)")
-    return np.ascontiguousarray(image[:, :, :3])
 
 
 def read_depth(path) -> np.ndarray:
@@ -166,14 +154,9 @@ def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = (), mapp
     return data
 
 
-def write_pickle(path, data) -> None:
-    """Write atomically (temporary file + rename) so an interrupted run never leaves a truncated file."""
-    atomic_write(path, lambda handle: pickle.dump(data, handle, protocol=pickle.HIGHEST_PROTOCOL), fsync=False)
-
-
 def write_label(path, rows: list[TruthRow], test_split: bool) -> None:
     """Write ``<frame>_label.pkl`` (:func:`hspose.nocs_label.label_dict`) atomically."""
-    write_pickle(path, label_dict(rows, test_split))
+    atomic_write_pickle(path, label_dict(rows, test_split), fsync=False)
 
 
 def read_label(path) -> dict:

@@ -43,7 +43,7 @@ from hspose.data.nocs import (
 )
 from hspose.data.prepare_journal import stamps
 from hspose.data.prepare_poses import fit_pnp, fit_similarity, match_gt
-from hspose.data.preprocess import bbox_from_mask
+from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.geometry.mug import recentre_mug_pose
 
 __all__ = ["PrepareConfig", "FrameContext", "frame_seed", "derive_handle_visibility", "process_frame",

@@ -13,9 +13,9 @@ import numpy as np
 from hspose.categories import CATEGORIES, MUG_ID
 from hspose.data.geometry import farthest_point_sampling, load_obj, sample_surface
 from hspose.data.layout import MODEL_PICKLES, NOCS_SUBSETS, SPLITS, model_dir, mug_meta_path
-from hspose.data.nocs import read_mug_meta, write_pickle
+from hspose.data.nocs import read_mug_meta
 from hspose.data.prepare_frames import PrepareConfig, frame_seed
-from hspose.fileio import parallel_map
+from hspose.fileio import atomic_write_pickle, parallel_map
 from hspose.geometry.mug import mug_recentring
 
 __all__ = ["prepare_models"]
@@ -87,6 +87,6 @@ def prepare_models(root, *, workers: int = 1, config: PrepareConfig | None = Non
         if meta is not None:
             mug_meta[name] = meta
     for pickle_name, table in tables.items():
-        write_pickle(out_dir / pickle_name, dict(sorted(table.items())))
-    write_pickle(meta_path, {k: [np.asarray(v[0]), float(v[1])] for k, v in mug_meta.items()})
+        atomic_write_pickle(out_dir / pickle_name, dict(sorted(table.items())), fsync=False)
+    atomic_write_pickle(meta_path, {k: [np.asarray(v[0]), float(v[1])] for k, v in mug_meta.items()}, fsync=False)
     return dropped

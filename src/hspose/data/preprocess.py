@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hspose.data.camera import Intrinsics
+from hspose.geometry.image_boxes import bbox_from_mask
 
 __all__ = [
     "Crop",
@@ -26,7 +27,7 @@ __all__ = [
     "crop_indices",
     "crop_image",
     "mask_border_noise",
-    "bbox_from_mask",
+    "check_depth",
     "sample_points",
     "crop_points",
     "object_points",
@@ -149,15 +150,6 @@ def mask_border_noise(mask: np.ndarray, rng: np.random.Generator, p: float = 0.5
     return out
 
 
-def bbox_from_mask(mask: np.ndarray) -> np.ndarray | None:
-    """(4,) int64 [y1, x1, y2, x2] with exclusive y2/x2, or None for an empty mask."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(mask.any(axis=0))
-    return np.array([rows[0], cols[0], rows[-1] + 1, cols[-1] + 1], dtype=np.int64)
-
-
 def sample_points(points: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) → (num_points, 3): a random subset without replacement when n ≥ num_points, else
     exact tiling (n // k copies of the list, then its first n % k points)."""
@@ -179,12 +171,20 @@ def _intrinsics(K) -> tuple[float, float, float, float]:
     return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
 
 
-def _check_depth(depth) -> np.ndarray:
+def check_depth(depth, *, require_valid: bool = False) -> np.ndarray:
+    """``depth`` as an (H, W) integer or float array; ValueError otherwise.
+
+    ``require_valid``: also refuse an image with no valid pixel (every value zero, negative or NaN).
+    """
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {depth.shape}")
-    if not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
-        raise ValueError(f"depth must be integer or float, got dtype {depth.dtype}")
+    if depth.dtype == bool or not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
+        raise ValueError(f"depth must be an integer or float image, got dtype {depth.dtype}")
+    if require_valid:
+        valid = np.isfinite(depth) & (depth > 0) if np.issubdtype(depth.dtype, np.floating) else depth > 0
+        if not valid.any():
+            raise ValueError("depth has no valid pixel: every value is zero, negative or NaN")
     return depth
 
 
@@ -249,7 +249,7 @@ def object_points(
     Raises:
         NotEnoughPoints: fewer than ``min_points`` valid pixels in the crop.
     """
-    depth_mm = _check_depth(depth_mm)
+    depth_mm = check_depth(depth_mm)
     mask = np.asarray(mask)
     if mask.shape != depth_mm.shape:
         raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth_mm.shape}")
@@ -307,7 +307,7 @@ def frame_object_points(
     """
     if rng is None:
         raise ValueError("frame_object_points needs an explicit numpy Generator (rng=...)")
-    depth_mm = _check_depth(depth_mm)
+    depth_mm = check_depth(depth_mm)
     masks = np.asarray(masks)
     if masks.ndim != 3 or masks.shape[1:] != depth_mm.shape:
         raise ValueError(f"masks must be (M, {depth_mm.shape[0]}, {depth_mm.shape[1]}), got {masks.shape}")

@@ -28,7 +28,7 @@ from hspose.inference import default_keep_sets
 from hspose.model.hspose import HSPose
 from hspose.seeding import frame_generator
 
-__all__ = ["evaluate_model", "predict_frame", "frame_result", "hardware_description", "summarize_seeds",
+__all__ = ["evaluate_model", "predict_eval_frame", "frame_result", "hardware_description", "summarize_seeds",
            "render_overlays", "evaluate_checkpoints"]
 
 log = logging.getLogger("hspose.evaluate")
@@ -45,7 +45,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def predict_frame(model: HSPose, frame: EvalFrame, generator: torch.Generator, device: torch.device,
+def predict_eval_frame(model: HSPose, frame: EvalFrame, generator: torch.Generator, device: torch.device,
                   keep_sets: tuple[torch.Tensor, torch.Tensor] | None = None):
     """(rotations (K',3,3), translations (K',3), sizes (K',3)) numpy for the frame's kept detections.
 
@@ -114,7 +114,7 @@ def evaluate_model(model: HSPose, config: ExperimentConfig, *, split: str = "rea
             frame = dataset[index]
             _sync(device)
             net_start = time.perf_counter()
-            rotations, translations, sizes = predict_frame(model, frame, frame_generator(seed, index), device,
+            rotations, translations, sizes = predict_eval_frame(model, frame, frame_generator(seed, index), device,
                                                            keep_sets)
             _sync(device)
             end = time.perf_counter()

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hspose.categories import NUM_CATEGORIES
-from hspose.fileio import atomic_write
+from hspose.fileio import atomic_write_pickle
 
 __all__ = ["REQUIRED_KEYS", "validate_frame", "save_frame_result", "load_frame_results"]
 
@@ -104,7 +104,7 @@ def save_frame_result(path: str | os.PathLike, frame: Mapping) -> Path:
     path = Path(path)
     validate_frame(frame, path.name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda handle: pickle.dump(dict(frame), handle, protocol=pickle.HIGHEST_PROTOCOL))
+    atomic_write_pickle(path, dict(frame))
     return path
 
 

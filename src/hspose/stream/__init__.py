@@ -4,8 +4,8 @@ Level 4, beside :mod:`hspose.inference` and :mod:`hspose.detect`.
 """
 
 from hspose.stream.pipeline import StreamSummary, frame_record, overlay, predict_frame, run_stream, write_png
-from hspose.stream.sources import BadFrame, Frame, RealSenseSource, folder_frames, folder_pairs, read_color
-from hspose.stream.track import PoseTracker, Track, box_iou, chordal_mean
+from hspose.stream.sources import BadFrame, Frame, RealSenseSource, folder_frames, folder_pairs
+from hspose.stream.track import PoseTracker, Track, chordal_mean
 
 __all__ = [
     "BadFrame",
@@ -14,14 +14,12 @@ __all__ = [
     "RealSenseSource",
     "StreamSummary",
     "Track",
-    "box_iou",
     "chordal_mean",
     "folder_frames",
     "folder_pairs",
     "frame_record",
     "overlay",
     "predict_frame",
-    "read_color",
     "run_stream",
     "write_png",
 ]

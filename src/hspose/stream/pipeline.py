@@ -88,8 +88,8 @@ def write_png(path, image: np.ndarray) -> Path:
 def predict_frame(frame: Frame, detector, estimator, frame_index: int, tracker: PoseTracker | None = None,
                   min_score: float = 0.0):
     """Detect, estimate (and track) one frame. Returns (record, overlay inputs, timings in s)."""
-    from hspose.data.preprocess import bbox_from_mask
     from hspose.detect.base import filter_detections
+    from hspose.geometry.image_boxes import bbox_from_mask
 
     tic = time.perf_counter()
     detections = filter_detections(as_detections(detector(frame.color), frame.depth.shape), min_score)

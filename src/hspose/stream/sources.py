@@ -24,11 +24,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hspose.data.camera import Intrinsics, load_depth_input, read_png
+from hspose.data.camera import Intrinsics, load_depth_input, read_color
 from hspose.data.layout import natural_key
 from hspose.extras import require
 
-__all__ = ["Frame", "BadFrame", "folder_pairs", "folder_frames", "read_color", "RealSenseSource"]
+__all__ = ["Frame", "BadFrame", "folder_pairs", "folder_frames", "RealSenseSource"]
 
 log = logging.getLogger(__name__)
 _COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -47,16 +47,6 @@ class BadFrame(NamedTuple):
     name: str
     error: str
     source: str = ""
-
-
-def read_color(path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of a colour image (grey is repeated, an alpha channel dropped)."""
-    image = read_png(path, "colour image")
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] not in (3, 4) or image.dtype != np.uint8:
-        raise ValueError(f"{path}: colour image must be 8-bit RGB, got {image.shape} {image.dtype}")
-    return np.ascontiguousarray(image[:, :, :3])
 
 
 def folder_pairs(folder) -> list[tuple[str, Path, Path]]:

@@ -21,18 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hspose.geometry.image_boxes import box_iou_2d
 from hspose.geometry.rotation import rotation_angle_deg
 
-__all__ = ["PoseTracker", "Track", "box_iou", "chordal_mean"]
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two y1, x1, y2, x2 boxes (exclusive ends)."""
-    y1, x1 = max(a[0], b[0]), max(a[1], b[1])
-    y2, x2 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, float(y2 - y1)) * max(0.0, float(x2 - x1))
-    area = float((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1])) - inter
-    return inter / area if area > 0 else 0.0
+__all__ = ["PoseTracker", "Track", "chordal_mean"]
 
 
 def chordal_mean(rotations: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -76,7 +68,7 @@ class PoseTracker:
         for i in range(count):
             for j, track in enumerate(self.tracks):
                 if track.category == int(categories[i]):
-                    iou = box_iou(np.asarray(boxes[i]), track.box)
+                    iou = box_iou_2d(np.asarray(boxes[i]), track.box)
                     if iou >= self.min_iou:
                         pairs.append((iou, i, j))
         assigned: dict[int, int] = {}

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from hspose.categories import NUM_CATEGORIES
+from hspose.geometry.image_boxes import bbox_from_mask
 
-__all__ = ["DetectionOptions", "simulate_detections", "mask_bbox"]
+__all__ = ["DetectionOptions", "simulate_detections"]
 
 
 @dataclass(frozen=True)
@@ -31,16 +32,9 @@ class DetectionOptions:
     outlier_ratio: float = 0.0
 
 
-def mask_bbox(mask: np.ndarray) -> np.ndarray:
-    """[y1, x1, y2, x2] int32 of a boolean mask, y2/x2 exclusive; zeros for an empty mask."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if not len(rows):
-        return np.zeros(4, np.int32)
-    return np.array([rows[0], cols[0], rows[-1] + 1, cols[-1] + 1], np.int32)
-
-
 def _crop(mask: np.ndarray, margin: int):
-    y1, x1, y2, x2 = mask_bbox(mask)
+    box = bbox_from_mask(mask)
+    y1, x1, y2, x2 = (0, 0, 0, 0) if box is None else box  # an occluded distractor: the top-left margin
     h, w = mask.shape
     return slice(max(0, y1 - margin), min(h, y2 + margin)), slice(max(0, x1 - margin), min(w, x2 + margin))
 
@@ -169,7 +163,7 @@ def simulate_detections(
         stacked[:, :, j] = masks[i]
     return {
         "pred_class_ids": np.asarray([classes[i] for i in order], np.int32),
-        "pred_bboxes": np.asarray([mask_bbox(masks[i]) for i in order], np.int32).reshape(-1, 4),
+        "pred_bboxes": np.asarray([bbox_from_mask(masks[i]) for i in order], np.int32).reshape(-1, 4),  # non-empty
         "pred_scores": np.asarray([scores[i] for i in order], np.float32),
         "pred_masks": stacked,
     }

@@ -14,11 +14,12 @@ from typing import NamedTuple
 import numpy as np
 
 from hspose.categories import MUG_ID, to_nocs_class_id
+from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.geometry.mug import mug_recentring, recentre_mug_pose
 from hspose.nocs_label import TruthRow, label_dict, similarity_matrix
 
 from . import writer
-from .detections import mask_bbox, simulate_detections
+from .detections import simulate_detections
 from .meshes import InstanceModel
 from .options import SynthOptions
 from .render import PosedMesh, RenderResult, pixel_directions, render, rows_times, table_triangles
@@ -26,7 +27,7 @@ from .scene import CameraView, Intrinsics, SceneLayout, sample_layout, sample_vi
 from .sensor import apply_sensor
 from .shade import grain_texture, shade
 
-__all__ = ["FrameMaker", "FrameKey", "ObjectPose", "RenderedView", "VisibleObject", "frame_prefix",
+__all__ = ["FrameMaker", "FrameKey", "RigidPose", "RenderedView", "VisibleObject", "frame_prefix",
            "IMAGE_STYLES", "MIN_PIXELS", "SPLIT_CODES"]
 
 SPLIT_CODES = {"train": 1, "test": 2}
@@ -47,8 +48,8 @@ class FrameKey(NamedTuple):
     frame: int  # within the scene
 
 
-class ObjectPose(NamedTuple):
-    """X_cam = rotation @ X_obj + translation."""
+class RigidPose(NamedTuple):
+    """An object's placement in the camera frame: X_cam = rotation @ X_obj + translation."""
 
     rotation: np.ndarray
     translation: np.ndarray
@@ -60,7 +61,7 @@ class RenderedView:
 
     layout: SceneLayout
     view: CameraView
-    poses: list[ObjectPose]
+    poses: list[RigidPose]
     result: RenderResult
     depth_mm: np.ndarray  # (H, W) uint16, after the sensor model
     counts: list[int]  # pixels with depth per object (0 for distractors)
@@ -71,7 +72,7 @@ class VisibleObject(NamedTuple):
 
     instance_id: int
     model: InstanceModel
-    pose: ObjectPose
+    pose: RigidPose
     pixels: np.ndarray  # (H, W) bool
     handle_visibility: int
 
@@ -127,7 +128,7 @@ class FrameMaker:
         view = sample_view(layout, intr, rng, o.distance, o.elevation_deg)
         poses, meshes = [], []
         for obj in layout.objects:
-            pose = ObjectPose(view.rotation @ obj.rotation, view.rotation @ (obj.position - view.eye))
+            pose = RigidPose(view.rotation @ obj.rotation, view.rotation @ (obj.position - view.eye))
             poses.append(pose)
             # Posed rather than transformed: embree keeps one acceleration structure per model.
             meshes.append(PosedMesh(obj.model.triangles, pose.rotation, pose.translation, key=obj.model.name))
@@ -270,7 +271,7 @@ def _truth(visible: list[VisibleObject], test_split: bool) -> dict:
     """Truth in the schema, units and frame of SPD's ``_label.pkl`` (mugs re-centred), plus ``sizes``,
     the metric box extents of each model."""
     rows = []
-    for obj in visible:
+    for obj in visible:  # each with at least MIN_PIXELS pixels: its mask's box is never empty
         model = obj.model
         diagonal = float(np.linalg.norm(model.extents))
         scale, translation, unit_size = diagonal, obj.pose.translation.copy(), model.extents / diagonal
@@ -278,7 +279,7 @@ def _truth(visible: list[VisibleObject], test_split: bool) -> dict:
             shift, mug_scale = mug_recentring(model.vertices / diagonal)
             scale, translation = recentre_mug_pose(diagonal, obj.pose.rotation, translation, shift, mug_scale)
             unit_size = 2 * np.abs((model.vertices / diagonal + shift) * mug_scale).max(axis=0)
-        rows.append(TruthRow(to_nocs_class_id(model.category), obj.instance_id, model.name, mask_bbox(obj.pixels),
+        rows.append(TruthRow(to_nocs_class_id(model.category), obj.instance_id, model.name, bbox_from_mask(obj.pixels),
                              scale, obj.pose.rotation, translation, obj.handle_visibility, size=unit_size))
     truth = label_dict(rows, test_split)
     truth["sizes"] = np.asarray([obj.model.extents for obj in visible], np.float32).reshape(len(rows), 3)

@@ -7,13 +7,12 @@ never leaves a half-written file under a final name.
 from __future__ import annotations
 
 import functools
-import pickle
 import zlib
 from pathlib import Path
 
 import numpy as np
 
-from hspose.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from hspose.fileio import atomic_write_bytes, atomic_write_json, atomic_write_pickle, atomic_write_text
 
 __all__ = [
     "PNG_STYLES",
@@ -96,7 +95,7 @@ def write_png(path: Path, array: np.ndarray, compress_level: int = 3, style: str
 
 
 def write_pickle(path: Path, obj) -> None:
-    atomic_write_bytes(path, pickle.dumps(obj, protocol=4), fsync=False)
+    atomic_write_pickle(path, obj, fsync=False, protocol=4)
 
 
 def write_json(path: Path, obj) -> None:
