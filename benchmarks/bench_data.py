@@ -33,11 +33,11 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from hspose.categories import MUG_ID, from_nocs_class_id
-    from hspose.data.camera import load_depth
     from hspose.data.datasets import MixedSourceSampler, PoseDataset
+    from hspose.data.images import load_depth
     from hspose.data.nocs import read_detections, read_label, read_list
-    from hspose.data.prepare import prepare, prepare_models
     from hspose.data.preprocess import frame_object_points
+    from hspose.prepare import prepare, prepare_models
     from hspose.synth import generate_dataset
 
     root = Path(tempfile.mkdtemp()) / "synth"
@@ -105,7 +105,7 @@ def main() -> None:
     )
 
     times, objects = [], []
-    from hspose.data.camera import intrinsics_for
+    from hspose.data.nocs import intrinsics_for
 
     K = intrinsics_for(root, "Real")
     rng = np.random.default_rng(0)

@@ -30,8 +30,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
-from hspose.data.camera import REAL275  # noqa: E402
 from hspose.export import export_onnx  # noqa: E402
+from hspose.geometry.camera import REAL275  # noqa: E402
 from hspose.inference import PoseEstimator  # noqa: E402
 from hspose.process import configure_process  # noqa: E402
 

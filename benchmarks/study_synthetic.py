@@ -33,12 +33,12 @@ import torch  # noqa: E402
 
 from hspose.checkpoint import load_model  # noqa: E402
 from hspose.config import load_config, model_config  # noqa: E402
-from hspose.data.prepare import prepare  # noqa: E402
 from hspose.engine.evaluate import evaluate_model, summarize_seeds  # noqa: E402
 from hspose.engine.train import latest_checkpoint, train  # noqa: E402
 from hspose.evaluation.plots import plot_metric_vs_outlier_ratio  # noqa: E402
 from hspose.fileio import atomic_write_json, atomic_write_text  # noqa: E402
 from hspose.model.hspose import HSPose, HSPoseConfig  # noqa: E402
+from hspose.prepare import prepare  # noqa: E402
 from hspose.synth import generate_dataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -127,7 +127,7 @@ def test_prefer_passive_wait_keeps_a_users_choice(monkeypatch):
 @pytest.fixture
 def scene_model():
     from hspose import HSPose, HSPoseConfig
-    from hspose.data.camera import REAL275
+    from hspose.geometry.camera import REAL275
 
     torch.manual_seed(0)
     model = HSPose(HSPoseConfig.preset("D0", encoder_channels=(16, 16, 32, 32, 32), head_hidden=(32, 16, 16))).eval()

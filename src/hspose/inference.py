@@ -33,8 +33,8 @@ import numpy as np
 import torch
 
 from hspose.categories import CATEGORY_NAMES, category_ids
-from hspose.data.camera import CAMERA25, REAL275, Intrinsics
 from hspose.data.preprocess import NUM_POINTS, check_depth, frame_object_points
+from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 from hspose.ops.graph import random_subsample
 from hspose.process import torch_threads
 from hspose.seeding import frame_generator
@@ -189,6 +189,35 @@ def _check_vector(values, count: int, name: str, width: int | None = None) -> np
     return values
 
 
+def _checked_inputs(depth, K, masks, categories, depth_scale, scores, bboxes):
+    """The arguments of :meth:`PoseEstimator.estimate`, checked and converted (ValueError naming the bad one)."""
+    depth = check_depth(depth, require_valid=True)
+    if not np.isfinite(depth_scale) or depth_scale <= 0:
+        raise ValueError(f"depth_scale must be a positive number (depth units per metre), got {depth_scale}")
+    K = resolve_intrinsics(K)
+    masks = _check_masks(masks, depth.shape)
+    count = len(masks)
+    category = category_ids(categories, count)
+    scores = np.ones(count) if scores is None else _check_vector(scores, count, "scores")
+    if bboxes is not None:
+        bboxes = _check_vector(bboxes, count, "bboxes", 4).astype(np.int64)
+    return depth, K, masks, category, scores, bboxes
+
+
+def _assemble(outputs, kept, category, scores, skipped: list) -> tuple[list[ObjectPose], list[int]]:
+    """One ``ObjectPose`` per network row; a non-finite pose is appended to ``skipped`` instead."""
+    rotation, translation, size = outputs
+    poses, indices = [], []
+    for row, index in enumerate(kept.tolist()):
+        r, t, s = (np.asarray(a[row], dtype=np.float64) for a in (rotation, translation, size))
+        if not (np.isfinite(r).all() and np.isfinite(t).all() and np.isfinite(s).all()):
+            skipped.append(SkippedObject(index, int(category[index]), "the network returned a non-finite pose"))
+            continue
+        poses.append(ObjectPose(int(category[index]), r, t, s, float(scores[index])))
+        indices.append(index)
+    return poses, indices
+
+
 class _TorchBackend:
     def __init__(self, model, device, threads: int | None = None):
         self.model = model
@@ -299,7 +328,7 @@ class PoseEstimator:
         Args:
             depth: (H, W) integer or float depth in units of 1/``depth_scale`` m (mm by default; pass
                 ``depth_scale=1`` for metres); zero, negative and NaN pixels are missing depth.
-            K: (3, 3) intrinsics, an :class:`~hspose.data.camera.Intrinsics`, or "real275" / "camera25".
+            K: (3, 3) intrinsics, an :class:`~hspose.geometry.camera.Intrinsics`, or "real275" / "camera25".
             masks: (M, H, W) bool instance masks.
             categories: M names ("mug") or 0-based ids.
             scores: (M,) detection scores (copied to the poses; 1.0 when omitted).
@@ -312,20 +341,45 @@ class PoseEstimator:
             first, counted in the skip reason or in ``.warnings``. No objects → empty.
         """
         start = time.perf_counter()
-        depth = check_depth(depth, require_valid=True)
-        if not np.isfinite(depth_scale) or depth_scale <= 0:
-            raise ValueError(f"depth_scale must be a positive number (depth units per metre), got {depth_scale}")
-        K = resolve_intrinsics(K)
-        masks = _check_masks(masks, depth.shape)
-        count = len(masks)
-        category = category_ids(categories, count)
-        scores = np.ones(count) if scores is None else _check_vector(scores, count, "scores")
-        if bboxes is not None:
-            bboxes = _check_vector(bboxes, count, "bboxes", 4).astype(np.int64)
+        depth, K, masks, category, scores, bboxes = _checked_inputs(depth, K, masks, categories, depth_scale,
+                                                                    scores, bboxes)
         depth, saturated, far = _usable_depth(depth, float(depth_scale), self.max_depth)
-        valid = _valid_pixels(depth)
+        candidates, skipped, warnings = self._screen(masks, category, _valid_pixels(depth), saturated, far)
+        rng = np.random.default_rng([self.seed, int(frame_index)])
+        chosen = np.asarray(candidates, dtype=np.int64)
+        # The crop stage still refuses a crop with fewer than 2 points (the official minimum), which a
+        # sparse mask can reach after resampling even with enough pixels in the image.
+        points, kept, skipped_raw = frame_object_points(depth, K, masks[chosen], None if bboxes is None else
+                                                        bboxes[chosen], self.num_points, rng, min_points=2,
+                                                        depth_scale=float(depth_scale))
+        kept = chosen[kept]
+        skipped += [SkippedObject(int(chosen[i]), int(category[chosen[i]]), reason) for i, reason in skipped_raw]
+        for message in warnings:
+            log.warning("%s", message)
+        timings = {"preprocess": time.perf_counter() - start, "network": 0.0, "assembly": 0.0}
+        poses, indices = [], []
+        if len(kept):
+            tic = time.perf_counter()
+            keep1, keep2 = draw_keep_sets(frame_generator(self.seed, frame_index), self.num_points,
+                                          self.backend.pool_rate)
+            outputs = self.backend(np.ascontiguousarray(points, dtype=np.float32), category[kept], keep1, keep2)
+            timings["network"] = time.perf_counter() - tic
+            tic = time.perf_counter()
+            poses, indices = _assemble(outputs, kept, category, scores, skipped)
+            timings["assembly"] = time.perf_counter() - tic
+        skipped.sort(key=lambda s: s.index)
+        self.last_timings = timings
+        for item in skipped:
+            log.info("object %d (%s) skipped: %s", item.index, CATEGORY_NAMES[item.category], item.reason)
+        return FramePoses(poses, indices, skipped, warnings)
+
+    def _screen(self, masks, category, valid, saturated, far):
+        """The objects with at least ``min_points`` valid depth pixels in their masks; the others skipped.
+
+        Returns (candidate mask indices, skipped objects, warnings about dropped depth inside kept masks).
+        """
         skipped, warnings, candidates = [], [], []
-        for index in range(count):
+        for index in range(len(masks)):
             pixels = int(np.count_nonzero(masks[index]))
             if pixels == 0:
                 skipped.append(SkippedObject(index, int(category[index]), "empty mask"))
@@ -342,43 +396,4 @@ class PoseEstimator:
             if dropped:
                 warnings.append(f"object {index} ({CATEGORY_NAMES[category[index]]}): {dropped} inside its mask")
             candidates.append(index)
-        rng = np.random.default_rng([self.seed, int(frame_index)])
-        chosen = np.asarray(candidates, dtype=np.int64)
-        # The crop stage still refuses a crop with fewer than 2 points (the official minimum), which a
-        # sparse mask can reach after resampling even with enough pixels in the image.
-        points, kept, skipped_raw = frame_object_points(depth, K, masks[chosen], None if bboxes is None else
-                                                        bboxes[chosen], self.num_points, rng, min_points=2,
-                                                        depth_scale=float(depth_scale))
-        kept = chosen[kept]
-        skipped += [SkippedObject(int(chosen[i]), int(category[chosen[i]]), reason) for i, reason in skipped_raw]
-        for message in warnings:
-            log.warning("%s", message)
-        timings = {"preprocess": time.perf_counter() - start, "network": 0.0, "assembly": 0.0}
-        if len(kept) == 0:
-            self.last_timings = timings
-            skipped.sort(key=lambda s: s.index)
-            for item in skipped:
-                log.info("object %d (%s) skipped: %s", item.index, CATEGORY_NAMES[item.category], item.reason)
-            return FramePoses(skipped=skipped, warnings=warnings)
-
-        tic = time.perf_counter()
-        keep1, keep2 = draw_keep_sets(frame_generator(self.seed, frame_index), self.num_points, self.backend.pool_rate)
-        rotation, translation, size = self.backend(np.ascontiguousarray(points, dtype=np.float32), category[kept],
-                                                   keep1, keep2)
-        timings["network"] = time.perf_counter() - tic
-
-        tic = time.perf_counter()
-        poses, indices = [], []
-        for row, index in enumerate(kept.tolist()):
-            r, t, s = (np.asarray(a[row], dtype=np.float64) for a in (rotation, translation, size))
-            if not (np.isfinite(r).all() and np.isfinite(t).all() and np.isfinite(s).all()):
-                skipped.append(SkippedObject(index, int(category[index]), "the network returned a non-finite pose"))
-                continue
-            poses.append(ObjectPose(int(category[index]), r, t, s, float(scores[index])))
-            indices.append(index)
-        skipped.sort(key=lambda s: s.index)
-        timings["assembly"] = time.perf_counter() - tic
-        self.last_timings = timings
-        for item in skipped:
-            log.info("object %d (%s) skipped: %s", item.index, CATEGORY_NAMES[item.category], item.reason)
-        return FramePoses(poses, indices, skipped, warnings)
+        return candidates, skipped, warnings

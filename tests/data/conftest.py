@@ -15,7 +15,7 @@ def raw_tree(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def prepared_tree(raw_tree, tmp_path_factory):
-    from hspose.data.prepare import prepare
+    from hspose.prepare import prepare
 
     root = tmp_path_factory.mktemp("prepared") / "tree"
     shutil.copytree(raw_tree[0], root)

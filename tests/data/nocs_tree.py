@@ -10,7 +10,7 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from hspose.data.camera import CAMERA25, REAL275, Intrinsics
+from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 
 H, W = 480, 640
 

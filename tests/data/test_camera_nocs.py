@@ -6,7 +6,9 @@ import pytest
 from PIL import Image
 
 from hspose.data import nocs
-from hspose.data.camera import CAMERA25, REAL275, Intrinsics, backproject, intrinsics_for, load_depth
+from hspose.data.images import load_depth
+from hspose.data.nocs import intrinsics_for
+from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics, backproject
 
 
 def test_real_uint16_depth_round_trip(tmp_path):

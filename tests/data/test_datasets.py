@@ -143,8 +143,8 @@ def test_eval_from_detections_reports_skips_and_keeps_frame(prepared_tree, tmp_p
 def test_camera_composed_depth(prepared_tree, tmp_path):
     from PIL import Image
 
-    from hspose.data.camera import load_depth
-    from hspose.data.datasets import depth_image_path
+    from hspose.data.images import load_depth
+    from hspose.nocs_layout import depth_image_path
 
     root = tmp_path / "t"
     shutil.copytree(prepared_tree[0], root)

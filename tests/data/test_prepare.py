@@ -6,7 +6,7 @@ import pytest
 
 from hspose.cli import main as cli_main
 from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_meta
-from hspose.data.prepare import prepare
+from hspose.prepare import prepare
 
 
 def rotation_error_deg(a, b):
@@ -220,7 +220,7 @@ def test_redo_prepares_everything_again(raw_tree, tmp_path, capsys):
 
 
 def test_gt_pickles_are_found_once_under_each_naming(tmp_path):
-    from hspose.data.prepare_frames import FrameContext, PrepareConfig, gt_candidates
+    from hspose.prepare.frames import FrameContext, PrepareConfig, gt_candidates
 
     camera, real = tmp_path / "gts" / "val", tmp_path / "gts" / "real_test"
     camera.mkdir(parents=True)
@@ -236,7 +236,7 @@ def test_gt_pickles_are_found_once_under_each_naming(tmp_path):
 
 
 def test_every_layout_table_names_every_split():
-    from hspose.data.layout import LIST_FILES, MODEL_PICKLES, NOCS_SUBSETS, SPLITS, TEST_SPLITS
+    from hspose.nocs_layout import LIST_FILES, MODEL_PICKLES, NOCS_SUBSETS, SPLITS, TEST_SPLITS
 
     # prepare indexes each table by (source, split) of SPLITS; a split missing from one is a KeyError there
     assert set(MODEL_PICKLES) == set(LIST_FILES) == set(NOCS_SUBSETS) == set(SPLITS)

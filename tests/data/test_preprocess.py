@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from hspose.data.camera import REAL275
 from hspose.data.preprocess import (
     Crop,
     NotEnoughPoints,
@@ -13,6 +12,7 @@ from hspose.data.preprocess import (
     square_window,
     window_crop,
 )
+from hspose.geometry.camera import REAL275
 
 
 def reference_get_bbox(bbox, h=480, w=640):

@@ -19,7 +19,7 @@ def _generate_dataset():
 @pytest.mark.slow
 def test_prepare_reproduces_synthetic_truth(tmp_path):
     generate_dataset = _generate_dataset()
-    from hspose.data.prepare import prepare
+    from hspose.prepare import prepare
 
     root = tmp_path / "synth"
     generate_dataset(root, 12, 6, seed=11, workers=2, noise=False)  # clean depth

@@ -4,7 +4,7 @@ import pytest
 @pytest.fixture(scope="session")
 def synthetic_root(tmp_path_factory):
     """A small prepared synthetic NOCS tree (generator + prepare), shared by the engine tests."""
-    from hspose.data.prepare import prepare
+    from hspose.prepare import prepare
     from hspose.synth import generate_dataset
 
     root = tmp_path_factory.mktemp("synthetic") / "data"

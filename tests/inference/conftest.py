@@ -3,7 +3,7 @@
 import pytest
 from inference_helpers import OBJECTS, render_boxes, small_model
 
-from hspose.data.camera import REAL275
+from hspose.geometry.camera import REAL275
 
 
 @pytest.fixture(scope="session")

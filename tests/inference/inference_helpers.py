@@ -9,7 +9,7 @@ import torch
 
 from hspose import HSPose, HSPoseConfig
 from hspose.checkpoint import save_checkpoint
-from hspose.data.camera import REAL275
+from hspose.geometry.camera import REAL275
 
 SMALL = dict(encoder_channels=(16, 16, 32, 32, 32), head_hidden=(32, 16, 16))
 

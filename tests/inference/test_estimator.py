@@ -10,8 +10,8 @@ from PIL import Image
 from hspose import HSPoseConfig
 from hspose.categories import category_id
 from hspose.checkpoint import official_to_checkpoint, save_checkpoint
-from hspose.data.camera import REAL275
 from hspose.data.datasets import EvalDataset
+from hspose.geometry.camera import REAL275
 from hspose.inference import PoseEstimator, frame_generator
 
 CATEGORIES = [o[0] for o in OBJECTS]

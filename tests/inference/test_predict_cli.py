@@ -8,7 +8,7 @@ from PIL import Image
 
 from hspose.categories import category_id
 from hspose.cli import main
-from hspose.data.camera import REAL275
+from hspose.geometry.camera import REAL275
 from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.inference import PoseEstimator
 

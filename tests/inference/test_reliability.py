@@ -13,7 +13,7 @@ from inference_helpers import OBJECTS, saved_small_model
 from PIL import Image
 
 from hspose.cli import main
-from hspose.data.camera import load_depth, load_depth_input
+from hspose.data.images import load_depth, load_depth_input
 from hspose.inference import PoseEstimator
 
 CATEGORIES = [o[0] for o in OBJECTS]

@@ -11,7 +11,7 @@ from inference_helpers import OBJECTS, render_boxes, rotation_about, saved_small
 from PIL import Image
 
 from hspose.cli import main
-from hspose.data.camera import REAL275
+from hspose.geometry.camera import REAL275
 
 # The stub detector segments by exact colour: each object is painted in its own colour.
 PALETTE = [(200, 30, 30), (30, 200, 30), (30, 30, 200), (200, 200, 30), (200, 30, 200)]

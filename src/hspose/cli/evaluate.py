@@ -29,7 +29,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from hspose.config import load_config
-    from hspose.engine.evaluate import evaluate_checkpoints
+    from hspose.engine.evaluate import EvaluationStudy, evaluate_checkpoints
 
     config = load_config(args.config, args.overrides)
     detections = None if args.gt_masks else (args.detections or config.eval.detections)
@@ -42,8 +42,11 @@ def run(args) -> int:
     from hspose.cli._outputs import check_writable_folder
 
     check_writable_folder(out, "--out")
-    evaluate_checkpoints(config, args.checkpoint, out, labels=args.label, split=args.split or config.eval.split,
-                         detections=detections, seeds=args.seeds, outlier_ratios=ratios, visualize=args.visualize,
-                         max_frames=args.max_frames if args.max_frames is not None else config.eval.max_frames,
-                         device=args.device, fixed_keep_sets=args.fixed_keep_sets)
+    study = EvaluationStudy(split=args.split or config.eval.split, detections=detections,
+                            max_frames=args.max_frames if args.max_frames is not None else config.eval.max_frames,
+                            seeds=args.seeds, outlier_ratios=tuple(ratios or ()), visualize=args.visualize,
+                            fixed_keep_sets=args.fixed_keep_sets)
+    summary = evaluate_checkpoints(config, args.checkpoint, out, study, labels=args.label, device=args.device)
+    for report in summary["reports"].values():
+        print(f"report: {report}")
     return 0

@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from hspose.data.prepare import PrepareConfig, prepare
+    from hspose.prepare import PrepareConfig, prepare
 
     manifest = prepare(
         args.root,

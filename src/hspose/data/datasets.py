@@ -6,10 +6,10 @@ Training samples follow network.md §3.2. Every sample is a pure function of (da
 ``np.random.default_rng([seed, item, draw])``. Samplers (:mod:`hspose.data.samplers`) emit such
 indices, so training resumes exactly with any number of workers.
 
-The modules beside this one: :mod:`~hspose.data.layout` (file names), :mod:`~hspose.data.index`
-(the instance index and its cache), :mod:`~hspose.data.samplers`, :mod:`~hspose.data.eval_frames`
-(the evaluation frames). Their public names are re-exported here, where callers have always
-imported them.
+The modules beside this one: :mod:`~hspose.data.index` (the instance index and its cache),
+:mod:`~hspose.data.samplers`, :mod:`~hspose.data.eval_frames` (the evaluation frames); the file
+names are :mod:`hspose.nocs_layout`'s. The samplers and the evaluation dataset are re-exported
+here, where the trainer and the evaluation import them.
 """
 
 from __future__ import annotations
@@ -23,15 +23,15 @@ import torch
 from torch.utils.data import Dataset
 
 from hspose.categories import mean_size_table, symmetry_flags
-from hspose.data.camera import Intrinsics, backproject, intrinsics_for, load_depth
 from hspose.data.eval_frames import EvalDataset, EvalFrame
+from hspose.data.images import load_depth
 from hspose.data.index import HANDLE_MODES, InstanceIndex, load_index
-from hspose.data.layout import (
-    CAMERA_DEPTHS,
-    INDEX_CACHE_DIR,
-    LIST_FILES,
+from hspose.data.nocs import intrinsics_for, read_list, read_mask, read_model_points, read_mug_handle
+from hspose.data.preprocess import NUM_POINTS, crop_points, dzi_crop, sample_points, square_window, window_crop
+from hspose.data.samplers import MixedSourceSampler
+from hspose.geometry.camera import Intrinsics, backproject
+from hspose.nocs_layout import (
     MASK,
-    MODEL_PICKLES,
     check_camera_depth,
     check_root,
     check_source,
@@ -41,9 +41,6 @@ from hspose.data.layout import (
     model_pickle_path,
     mug_handle_path,
 )
-from hspose.data.nocs import read_list, read_mask, read_model_points, read_mug_handle
-from hspose.data.preprocess import NUM_POINTS, crop_points, dzi_crop, sample_points, square_window, window_crop
-from hspose.data.samplers import MixedSourceSampler
 from hspose.structures import PoseSample
 
 __all__ = [
@@ -53,11 +50,6 @@ __all__ = [
     "EvalDataset",
     "EvalFrame",
     "synthetic_dataset",
-    "MODEL_PICKLES",
-    "LIST_FILES",
-    "CAMERA_DEPTHS",
-    "INDEX_CACHE_DIR",
-    "depth_image_path",
 ]
 
 log = logging.getLogger(__name__)
@@ -79,7 +71,7 @@ class PoseDataset(Dataset):
         handle_visibility: "auto" (label key, else ``Real/train/mug_handle.pkl``, else visible),
             "file" (the hand-labelled file first) or "visible".
         intrinsics: default ``intrinsics_for(root, source)``.
-        camera_depth: "plain" or "composed" CAMERA depth (:func:`hspose.data.layout.depth_image_path`).
+        camera_depth: "plain" or "composed" CAMERA depth (:func:`hspose.nocs_layout.depth_image_path`).
         index_cache: keep the (frame, instance) index in ``ROOT/.hspose_index/`` under a fingerprint
             of the list, the labels' sizes and times, the model file and the options
             (:mod:`hspose.data.index`). Measured on a 16k-frame list: 10 µs instead of 166 µs per

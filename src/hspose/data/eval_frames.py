@@ -14,18 +14,21 @@ import torch
 from torch.utils.data import Dataset
 
 from hspose.categories import mean_size_table, symmetry_flags
-from hspose.data.camera import Intrinsics, intrinsics_for, load_depth
-from hspose.data.layout import (
+from hspose.data.images import load_depth
+from hspose.data.nocs import intrinsics_for, read_detections, read_label, read_list, read_mask
+from hspose.data.preprocess import NUM_POINTS, frame_object_points
+from hspose.geometry.camera import Intrinsics
+from hspose.nocs_layout import (
+    BENCHMARKS,
     LABEL,
     MASK,
     check_camera_depth,
     check_root,
     depth_image_path,
+    detection_name,
     frame_file,
     list_path,
 )
-from hspose.data.nocs import read_detections, read_label, read_list, read_mask
-from hspose.data.preprocess import NUM_POINTS, frame_object_points
 
 __all__ = ["EvalDataset", "EvalFrame"]
 
@@ -62,7 +65,8 @@ class EvalDataset(Dataset):
     Frame i's randomness is ``default_rng([seed, i])``.
     """
 
-    SPLITS = {"real_test": ("Real", "test", "REAL275"), "camera_val": ("CAMERA", "val", "CAMERA25")}
+    SPLITS = {"real_test": ("Real", "test", BENCHMARKS[("Real", "test")]),
+              "camera_val": ("CAMERA", "val", BENCHMARKS[("CAMERA", "val")])}
 
     def __init__(
         self,
@@ -109,8 +113,7 @@ class EvalDataset(Dataset):
         return len(self.frames)
 
     def detection_path(self, rel: str) -> Path:
-        parts = rel.split("/")
-        return self.detections_dir / f"results_{self.subset}_{parts[-2]}_{parts[-1]}.pkl"
+        return self.detections_dir / detection_name(self.subset, rel)
 
     def _detections(self, rel: str, depth: np.ndarray, label: dict | None) -> tuple:
         """(masks (K, H, W), class ids (K,) 1-based, scores (K,), boxes (K, 4), the detection file's dict);

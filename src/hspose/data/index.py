@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from hspose.categories import MUG_ID, from_nocs_class_id
-from hspose.data.layout import INDEX_CACHE_DIR, MODEL_PICKLES, file_stamp, label_path, model_pickle_path
 from hspose.data.nocs import mug_handle_lookup, read_label
 from hspose.fileio import atomic_write_bytes
+from hspose.nocs_layout import INDEX_CACHE_DIR, MODEL_PICKLES, file_stamp, label_path, model_pickle_path
 
 __all__ = ["InstanceIndex", "INDEX_ARRAYS", "HANDLE_MODES", "build_index", "load_index", "INDEX_CACHE_DIR"]
 

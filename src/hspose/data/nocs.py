@@ -13,9 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hspose.data.camera import load_depth, read_png
+from hspose.data.images import load_depth, read_png
 from hspose.fileio import atomic_write_pickle, atomic_write_text
+from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 from hspose.nocs_label import LABEL_KEYS, TruthRow, label_dict
+from hspose.nocs_layout import SOURCES, intrinsics_path
 
 __all__ = [
     "MetaEntry",
@@ -39,6 +41,7 @@ __all__ = [
     "write_list",
     "read_mug_handle",
     "mug_handle_lookup",
+    "intrinsics_for",
 ]
 
 BACKGROUND_ID = 255  # mask value of background pixels
@@ -317,3 +320,14 @@ def mug_handle_lookup(table: dict[str, np.ndarray], scene: str, frame: str) -> i
     if values is None or not 0 <= index < len(values):
         return None
     return int(values[index])
+
+
+def intrinsics_for(root, source: str) -> Intrinsics:
+    """``ROOT/intrinsics.json`` when present (entry ``source`` if it has several), else the standard
+    REAL275 (``source`` "Real") or CAMERA25 ("CAMERA") intrinsics."""
+    if source not in SOURCES:
+        raise ValueError(f"source must be 'Real' or 'CAMERA', got {source!r}")
+    path = intrinsics_path(root)
+    if path.is_file():
+        return Intrinsics.from_json(path, key=source)
+    return REAL275 if source == "Real" else CAMERA25

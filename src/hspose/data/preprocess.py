@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hspose.data.camera import Intrinsics
+from hspose.geometry.camera import Intrinsics
 from hspose.geometry.image_boxes import bbox_from_mask
 
 __all__ = [

@@ -132,7 +132,7 @@ class FixedDetections:
 def from_mask_png(path, categories) -> Detections:
     """An instance-id mask PNG (0 and 255 are background); ``categories`` name the sorted ids in order,
     or explicitly as ``"ID=name"`` entries."""
-    from hspose.data.camera import read_png
+    from hspose.data.images import read_png
 
     image = read_png(path, "mask PNG")
     if image.ndim == 3:

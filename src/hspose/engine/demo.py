@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from hspose.config import load_config
+from hspose.nocs_layout import SEGMENTATION_RESULTS, list_path
 
 __all__ = ["run_demo", "DEMO_CONFIG", "hold_out_scenes", "plot_learning_curve", "learning_curve_table", "TimedHook",
            "training_time_parts"]
@@ -22,7 +23,7 @@ DEMO_CONFIG = Path(__file__).resolve().parents[3] / "configs" / "synthetic_demo.
 
 
 def _stage(name: str):
-    print(f"\n=== {name} ===", flush=True)
+    log.info("=== %s ===", name)
     return time.perf_counter()
 
 
@@ -113,7 +114,7 @@ def hold_out_scenes(root: str | Path, every: int = 5) -> tuple[str, str]:
     chosen on this split, drawn from the training instances, never on the test frames.
     """
     root = Path(root)
-    frames = [line.strip() for line in (root / "Real" / "train_list.txt").read_text().splitlines() if line.strip()]
+    frames = [line.strip() for line in list_path(root, "Real", "train").read_text().splitlines() if line.strip()]
     scenes = sorted({f.rsplit("/", 1)[0] for f in frames})
     held = set(scenes[::every])
     if not held or len(held) == len(scenes):
@@ -207,9 +208,7 @@ def _validation_report(trainer, eval_dir: Path, timings: dict, training_parts: d
              f"{errors['t_cm']:.2f} |\n"
              f"| constant predictor (training mean axes) | {errors['constant_y_deg']:.1f} | "
              f"{errors['constant_x_deg']:.1f} | — |")
-    wall = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
-    if training_parts:
-        wall += "\n\nTraining, by part:\n" + "\n".join(f"- {k}: {v:.0f} s" for k, v in training_parts.items())
+    wall = _wall_time(timings, training_parts)
     text = (f"# hspose demo --validate\n\nTrained without every 5th training scene; scored on the "
             f"{len(sampled.dataset)} objects of those held-out scenes (ground-truth masks). The test frames are "
             f"not scored.\n\n## Every held-out object\n\n{final}\n\n")
@@ -218,72 +217,48 @@ def _validation_report(trainer, eval_dir: Path, timings: dict, training_parts: d
                  f"\n\n{_curve_table(records)}\n\n")
     text += f"## Wall time\n\n{wall}\n"
     report = atomic_write_text(eval_dir / "validation.md", text)
-    print(f"\nheld-out training scenes, all {len(sampled.dataset)} objects:\n{final}\n\nreport: {report}")
+    log.info("held-out training scenes, all %d objects:\n%s", len(sampled.dataset), final)
+    log.info("report: %s", report)
     return report
 
 
-def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 400,
-             test_frames: int = 60, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
-             frames_per_scene: int = 5, validate: bool = False) -> Path | None:
-    """Run the demo into ``out_dir``; ``validate`` trains without the held-out training scenes
-    (:func:`hold_out_scenes`), draws the learning curve on them and scores every held-out object
-    instead of the test frames (``eval/validation.md``): the mode recipes are chosen in.
-    Returns the report's path, or None when training was interrupted (SIGINT/SIGTERM)."""
-    from hspose.checkpoint import load_model
-    from hspose.data.prepare import prepare
-    from hspose.engine.evaluate import evaluate_model, render_overlays
-    from hspose.engine.train import Trainer, _stop_log_file, latest_checkpoint
-    from hspose.evaluation.report import format_table, write_report
-    from hspose.synth import generate_dataset
+def _demo_config(config_path, data_dir: Path, train_dir: Path, overrides, validate: bool):
+    """The demo's config: its folders, the generator's detections, and (``validate``) the held-out lists."""
+    held_out = [f"data.train_list={FIT_LIST}", f"eval.curve_list={VALIDATION_LIST}"] if validate else []
+    return load_config(config_path or DEMO_CONFIG, [f"data.root={data_dir}", f"train.out_dir={train_dir}",
+                                                    f"eval.detections={data_dir / SEGMENTATION_RESULTS}",
+                                                    *held_out, *(overrides or [])])
 
-    out_dir = Path(out_dir)
-    data_dir, train_dir, eval_dir = out_dir / "data", out_dir / "train", out_dir / "eval"
-    config = load_config(config_path or DEMO_CONFIG, [f"data.root={data_dir}", f"train.out_dir={train_dir}",
-                                                      f"eval.detections={data_dir / 'segmentation_results'}",
-                                                      *(overrides or [])])
-    timings, training_parts = {}, {}
 
-    start = _stage(f"1/4 synthetic data: {train_frames} train + {test_frames} test frames → {data_dir}")
-    # few views per layout, so that even a small test split covers every category
-    generate_dataset(data_dir, train_frames, test_frames, seed, workers=workers, progress=True,
-                     frames_per_scene=frames_per_scene)
-    timings["synth_s"] = time.perf_counter() - start
+def _train(config, train_dir: Path, start: float):
+    """Train (or resume) to ``train.steps``. Returns (trainer or None when already trained, the time
+    by part), or None when training was interrupted."""
+    from hspose.engine.train import Trainer, latest_checkpoint
 
-    start = _stage("2/4 prepare (labels, model points, lists)")
-    prepare(data_dir, workers=workers)
-    timings["prepare_s"] = time.perf_counter() - start
-    if validate:
-        fit, held = hold_out_scenes(data_dir)
-        config = load_config(config_path or DEMO_CONFIG, [f"data.root={data_dir}", f"train.out_dir={train_dir}",
-                                                          f"eval.detections={data_dir / 'segmentation_results'}",
-                                                          f"data.train_list={fit}", f"eval.curve_list={held}",
-                                                          *(overrides or [])])
-
-    start = _stage(f"3/4 train {config.train.steps} steps ({config.model})")
-    last, trainer = latest_checkpoint(train_dir), None
+    last = latest_checkpoint(train_dir)
     if last is not None and last.name == f"step_{config.train.steps:07d}.pt":
-        print(f"already trained: {last}")
-    else:
-        trainer = Trainer(config, resume=True)
-        hook_seconds: dict[str, float] = {}
-        trainer.register_hooks([TimedHook(hook, hook_seconds) for hook in trainer.build_hooks()])
-        result = trainer.run()
-        if result["interrupted"]:
-            print(f"training interrupted at step {result['step']}; re-run the demo to continue it")
-            return None
-        training_parts = training_time_parts(time.perf_counter() - start, trainer.data_time, hook_seconds)
-    timings["train_s"] = time.perf_counter() - start
-    checkpoint = latest_checkpoint(train_dir)
-    if validate:  # the test frames are not scored: the recipe is judged on the held-out training scenes only
-        if trainer is None:  # trained by an earlier run: the newest checkpoint, as the trainer resumes it
-            trainer = Trainer(config, resume=True)
-            _stop_log_file(trainer)
-        return _validation_report(trainer, eval_dir, timings, training_parts)
+        log.info("already trained: %s", last)
+        return None, {}
+    trainer = Trainer(config, resume=True)
+    hook_seconds: dict[str, float] = {}
+    trainer.register_hooks([TimedHook(hook, hook_seconds) for hook in trainer.build_hooks()])
+    result = trainer.run()
+    if result["interrupted"]:
+        log.warning("training interrupted at step %d; re-run the demo to continue it", result["step"])
+        return None
+    return trainer, training_time_parts(time.perf_counter() - start, trainer.data_time, hook_seconds)
+
+
+def _evaluate(config, train_dir: Path, eval_dir: Path, checkpoint: Path, timings: dict):
+    """The trained network on the test split (results, overlays) and, when its step-0 checkpoint is
+    there, the untrained one on the same frames. Returns (result, untrained result or None, overlays)."""
+    from hspose.checkpoint import load_model
+    from hspose.engine.evaluate import evaluate_model, render_overlays
 
     start = _stage("4/4 evaluate on the synthetic test split with its detections")
+    step0 = train_dir / "checkpoints" / "step_0000000.pt"
     model = load_model(checkpoint)
-    untrained = load_model(train_dir / "checkpoints" / "step_0000000.pt") if (
-        train_dir / "checkpoints" / "step_0000000.pt").is_file() else None
+    untrained = load_model(step0) if step0.is_file() else None
     result = evaluate_model(model, config, split="real_test", detections=config.eval.detections,
                             results_dir=eval_dir / "results", progress=True)
     overlays = render_overlays(config, result["frames"], eval_dir / "overlays", 4, "real_test")
@@ -293,15 +268,30 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
         start = time.perf_counter()
         before = evaluate_model(untrained, config, split="real_test", detections=config.eval.detections)
         timings["evaluate untrained_s"] = time.perf_counter() - start
+    return result, before, overlays
+
+
+_WHERE = "held-out test frames, ground-truth masks"
+
+
+def _wall_time(timings: dict, training_parts: dict) -> str:
+    wall = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
+    if training_parts:
+        wall += "\n\nTraining, by part:\n" + "\n".join(f"- {k}: {v:.0f} s" for k, v in training_parts.items())
+    return wall
+
+
+def _report_sections(config, train_dir: Path, eval_dir: Path, before, overlays, wall: str, train_frames: int,
+                     test_frames: int) -> dict[str, str]:
+    """The demo report's sections besides the metrics: curves, the untrained baseline, overlays, time."""
+    from hspose.evaluation.report import format_table
 
     sections = {}
     curve_records = _curve_records(train_dir / "learning_curve.jsonl")
-    table = _curve_table(curve_records)
-    where = "held-out test frames, ground-truth masks"
     learning = _plot_curve(curve_records, eval_dir / "learning_curve.png")
     if learning:
-        sections[f"Learning curve ({config.eval.curve_samples} fixed objects of the {where})"] = (
-            f"![learning curve]({learning.name})\n\n{table}")
+        sections[f"Learning curve ({config.eval.curve_samples} fixed objects of the {_WHERE})"] = (
+            f"![learning curve]({learning.name})\n\n{_curve_table(curve_records)}")
     curve = plot_training_curve(train_dir / "metrics.jsonl", eval_dir / "training_loss.png")
     if curve:
         sections["Training loss"] = f"![training loss]({curve.name})"
@@ -311,23 +301,74 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     if overlays:
         sections["Qualitative results (ground truth white, prediction green)"] = "\n".join(
             f"![{p.stem}](overlays/{p.name})" for p in overlays)
-    wall = "\n".join(f"- {k[:-2]}: {v:.0f} s" for k, v in timings.items())
-    if training_parts:
-        wall += "\n\nTraining, by part:\n" + "\n".join(f"- {k}: {v:.0f} s" for k, v in training_parts.items())
     sections["Wall time of this run (stages already done are reused)"] = wall
     sections["What this is"] = (
         f"A narrow HS-Pose ({config.model}) trained for {config.train.steps} steps of batch "
         f"{config.train.batch_size} on {train_frames} synthetic frames, evaluated on {test_frames} held-out frames "
         "with the generator's imperfect detections. It demonstrates the pipeline; paper-level accuracy needs the "
         "real data and the full schedule (README: Training on REAL275).")
+    return sections
+
+
+def _log_summary(result, timings: dict, training_parts: dict, train_dir: Path, eval_dir: Path, report: Path,
+                 checkpoint: Path) -> None:
+    from hspose.evaluation.report import format_table
+
+    log.info("\n%s", format_table(result["metrics"], result["box_metrics"], per_category=False))
+    log.info("wall time: %s", ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
+    if training_parts:
+        log.info("training:  %s", ", ".join(f"{k.split(' (')[0]} {v:.0f} s" for k, v in training_parts.items()))
+    table = _curve_table(_curve_records(train_dir / "learning_curve.jsonl"))
+    if table:
+        log.info("held-out median errors (%s):\n%s", _WHERE, table)
+    log.info("report:      %s", report)
+    log.info("checkpoint:  %s", checkpoint)
+    log.info("results:     %s", eval_dir / "results")
+    log.info("tensorboard: tensorboard --logdir %s", train_dir / "tensorboard")
+
+
+def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, *, train_frames: int = 400,
+             test_frames: int = 60, seed: int = 0, workers: int = 2, overrides: list[str] | None = None,
+             frames_per_scene: int = 5, validate: bool = False) -> Path | None:
+    """Run the demo into ``out_dir``; ``validate`` trains without the held-out training scenes
+    (:func:`hold_out_scenes`), draws the learning curve on them and scores every held-out object
+    instead of the test frames (``eval/validation.md``): the mode recipes are chosen in.
+    Returns the report's path, or None when training was interrupted (SIGINT/SIGTERM)."""
+    from hspose.engine.train import Trainer, _stop_log_file, latest_checkpoint
+    from hspose.evaluation.report import write_report
+    from hspose.prepare import prepare
+    from hspose.synth import generate_dataset
+
+    out_dir = Path(out_dir)
+    data_dir, train_dir, eval_dir = out_dir / "data", out_dir / "train", out_dir / "eval"
+    config = _demo_config(config_path, data_dir, train_dir, overrides, validate)
+    timings = {}
+    start = _stage(f"1/4 synthetic data: {train_frames} train + {test_frames} test frames → {data_dir}")
+    # few views per layout, so that even a small test split covers every category
+    generate_dataset(data_dir, train_frames, test_frames, seed, workers=workers, progress=True,
+                     frames_per_scene=frames_per_scene)
+    timings["synth_s"] = time.perf_counter() - start
+    start = _stage("2/4 prepare (labels, model points, lists)")
+    prepare(data_dir, workers=workers)
+    timings["prepare_s"] = time.perf_counter() - start
+    if validate:
+        hold_out_scenes(data_dir)
+    start = _stage(f"3/4 train {config.train.steps} steps ({config.model})")
+    trained = _train(config, train_dir, start)
+    if trained is None:
+        return None
+    trainer, training_parts = trained
+    timings["train_s"] = time.perf_counter() - start
+    checkpoint = latest_checkpoint(train_dir)
+    if validate:  # the test frames are not scored: the recipe is judged on the held-out training scenes only
+        if trainer is None:  # trained by an earlier run: the newest checkpoint, as the trainer resumes it
+            trainer = Trainer(config, resume=True)
+            _stop_log_file(trainer)
+        return _validation_report(trainer, eval_dir, timings, training_parts)
+    result, before, overlays = _evaluate(config, train_dir, eval_dir, checkpoint, timings)
+    sections = _report_sections(config, train_dir, eval_dir, before, overlays, _wall_time(timings, training_parts),
+                                train_frames, test_frames)
     report = write_report(eval_dir, result["metrics"], result["box_metrics"], title="hspose demo (synthetic data)",
                           extra_sections=sections, speed=result["speed"])
-    print(format_table(result["metrics"], result["box_metrics"], per_category=False))
-    print("\nwall time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
-    if training_parts:
-        print("training:  " + ", ".join(f"{k.split(' (')[0]} {v:.0f} s" for k, v in training_parts.items()))
-    if table:
-        print(f"\nheld-out median errors ({where}):\n{table}")
-    print(f"\nreport:      {report}\ncheckpoint:  {checkpoint}\nresults:     {eval_dir / 'results'}\n"
-          f"tensorboard: tensorboard --logdir {train_dir / 'tensorboard'}")
+    _log_summary(result, timings, training_parts, train_dir, eval_dir, report, checkpoint)
     return report

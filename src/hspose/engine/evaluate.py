@@ -8,11 +8,13 @@ left out; its frame still counts (the official evaluation drops the whole frame,
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import platform
 import statistics
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +28,11 @@ from hspose.evaluation.plots import plot_metric_vs_outlier_ratio
 from hspose.evaluation.report import format_table, write_report
 from hspose.inference import default_keep_sets
 from hspose.model.hspose import HSPose
+from hspose.nocs_layout import COLOR, frame_file
 from hspose.seeding import frame_generator
 
 __all__ = ["evaluate_model", "predict_eval_frame", "frame_result", "hardware_description", "summarize_seeds",
-           "render_overlays", "evaluate_checkpoints"]
+           "render_overlays", "EvaluationStudy", "evaluate_checkpoints"]
 
 log = logging.getLogger("hspose.evaluate")
 
@@ -179,7 +182,7 @@ def render_overlays(config: ExperimentConfig, frames: list[dict], out_dir: Path,
     """Ground-truth boxes in white and predictions in green on the colour images (the paper's figure)."""
     from PIL import Image
 
-    from hspose.data.camera import intrinsics_for
+    from hspose.data.nocs import intrinsics_for
     from hspose.evaluation.visualize import draw_pose_boxes
 
     source = EvalDataset.SPLITS[split][0]
@@ -188,7 +191,7 @@ def render_overlays(config: ExperimentConfig, frames: list[dict], out_dir: Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for result in frames[:count]:
-        color_path = Path(config.data.root) / source / f"{result['image_path']}_color.png"
+        color_path = frame_file(config.data.root, source, result["image_path"], COLOR)
         if not color_path.is_file():
             log.warning("no colour image %s; overlay skipped", color_path)
             continue
@@ -205,16 +208,102 @@ def render_overlays(config: ExperimentConfig, frames: list[dict], out_dir: Path,
     return written
 
 
-def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_dir: str | Path, *,
-                         labels: list[str] | None = None, split: str = "real_test", detections=None,
-                         seeds: int = 1, outlier_ratios: list[float] | None = None, visualize: int = 0,
-                         max_frames: int | None = None, device: str = "cpu", progress: bool = True,
-                         fixed_keep_sets: bool = False) -> dict:
-    """The ``hspose evaluate`` job: results, report, seeds study, outlier study, overlays.
+@dataclass(frozen=True)
+class EvaluationStudy:
+    """What ``hspose evaluate`` measures for each checkpoint, beyond the main run.
 
-    ``fixed_keep_sets`` adds a run with the exported graph's default keep-sets, reported beside the
-    random (seeded) ones.
+    ``seeds`` evaluation seeds (mean ± std when above 1), the noise study at ``outlier_ratios``,
+    ``visualize`` overlay images, and ``fixed_keep_sets``: a run with the exported graph's default
+    keep-sets, reported beside the random (seeded) ones. ``split``, ``detections`` and
+    ``max_frames`` select the frames of every run.
     """
+
+    split: str = "real_test"
+    detections: str | Path | None = None
+    max_frames: int | None = None
+    seeds: int = 1
+    outlier_ratios: tuple[float, ...] = ()
+    visualize: int = 0
+    fixed_keep_sets: bool = False
+    progress: bool = True
+
+
+def _write_json(path: Path, data) -> None:
+    path.write_text(json.dumps(data, indent=2, ensure_ascii=False))
+
+
+def _seed_study(run, main: dict, study: EvaluationStudy, seed: int, target: Path, sections: dict) -> dict:
+    """Metrics at ``study.seeds`` consecutive seeds from ``seed`` (the main run is the first): mean ± std."""
+    per_seed = [main["metrics"].summary()]
+    per_seed += [run(seed=seed + extra)["metrics"].summary() for extra in range(1, study.seeds)]
+    stats = summarize_seeds(per_seed)
+    sections[f"Mean ± std over {study.seeds} evaluation seeds ({seed}…{seed + study.seeds - 1}), NOCS IoU"] = \
+        _seed_table(stats)
+    _write_json(target / "metrics_seeds.json", stats)
+    return stats
+
+
+def _fixed_keep_sets_study(run, main: dict, seed: int, target: Path, sections: dict) -> dict:
+    """The main run again with the exported graph's fixed default keep-sets."""
+    fixed_summary = run(seed=seed, fixed_keep_sets=True)["metrics"].summary()
+    rows = {f"random keep-sets (seed {seed})": main["metrics"].summary()["mean"],
+            "fixed keep-sets (exported default)": fixed_summary["mean"]}
+    sections["Pooling keep-sets: random per frame vs the exported graph's fixed default (NOCS IoU, mean)"] = \
+        _rows_table(rows)
+    _write_json(target / "metrics_fixed_keep_sets.json", fixed_summary)
+    return fixed_summary
+
+
+def _outlier_curve(run, main: dict, ratios, seed: int) -> dict[float, dict]:
+    """Mean metrics at each outlier ratio (ratio 0 is the main run)."""
+    return {float(ratio): (main if ratio == 0 else run(seed=seed, outlier_ratio=ratio))["metrics"].summary()["mean"]
+            for ratio in ratios}
+
+
+def _evaluate_checkpoint(model, config: ExperimentConfig, study: EvaluationStudy, target: Path, label: str,
+                         summary: dict) -> dict:
+    """Every study of one checkpoint into ``target``, its report, and its entries of ``summary``.
+
+    Returns the mean metrics at each outlier ratio ({} without the noise study).
+    """
+    run = functools.partial(evaluate_model, model, config, split=study.split, detections=study.detections,
+                            max_frames=study.max_frames, progress=study.progress)
+    seed = config.eval.seed
+    main = run(seed=seed, results_dir=target / "results")
+    sections: dict[str, str] = {}
+    if study.seeds > 1:
+        summary.setdefault("seeds", {})[label] = _seed_study(run, main, study, seed, target, sections)
+    if study.fixed_keep_sets:
+        summary.setdefault("fixed_keep_sets", {})[label] = _fixed_keep_sets_study(run, main, seed, target, sections)
+    curve = _outlier_curve(run, main, study.outlier_ratios, seed) if study.outlier_ratios else {}
+    if study.visualize:
+        overlays = render_overlays(config, main["frames"], target / "overlays", study.visualize, study.split)
+        if overlays:
+            sections["Qualitative results (ground truth white, prediction green)"] = "\n".join(
+                f"![{p.stem}](overlays/{p.name})" for p in overlays)
+    report = write_report(target, main["metrics"], main["box_metrics"], title=f"hspose evaluation: {label}",
+                          extra_sections=sections, speed=main["speed"])
+    log.info("%s\n%s", label, format_table(main["metrics"], main["box_metrics"]))
+    summary.setdefault("reports", {})[label] = str(report)
+    summary.setdefault("speed", {})[label] = main["speed"]
+    summary.setdefault("metrics", {})[label] = main["metrics"].summary()
+    return curve
+
+
+def _write_outlier_study(out_dir: Path, outlier_results: dict, summary: dict) -> None:
+    keys = ["IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm"]
+    plot = plot_metric_vs_outlier_ratio(outlier_results, keys, out_dir / "outlier_robustness.png")
+    _write_json(out_dir / "outlier_robustness.json",
+                {k: {str(r): v for r, v in c.items()} for k, c in outlier_results.items()})
+    summary["outlier_plot"] = str(plot)
+    summary["outliers"] = outlier_results
+
+
+def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_dir: str | Path,
+                         study: EvaluationStudy = EvaluationStudy(), *, labels: list[str] | None = None,
+                         device: str = "cpu") -> dict:
+    """The ``hspose evaluate`` job: per checkpoint its results, report and the studies of ``study``;
+    then the outlier plot of all of them and ``evaluate_summary.json``. Returns that summary."""
     from hspose.checkpoint import load_model
 
     out_dir = Path(out_dir)
@@ -222,64 +311,14 @@ def evaluate_checkpoints(config: ExperimentConfig, checkpoints: list[str], out_d
     labels = labels or [Path(c).stem for c in checkpoints]
     if len(labels) != len(checkpoints):
         raise ValueError(f"{len(labels)} labels for {len(checkpoints)} checkpoints")
-    summary: dict = {"checkpoints": dict(zip(labels, checkpoints)), "split": split}
+    summary: dict = {"checkpoints": dict(zip(labels, checkpoints)), "split": study.split}
     outlier_results: dict = {}
     for label, checkpoint in zip(labels, checkpoints):
-        model = load_model(checkpoint, device=device)
         target = out_dir if len(checkpoints) == 1 else out_dir / label
-        base_seed = config.eval.seed
-        main = evaluate_model(model, config, split=split, detections=detections, seed=base_seed,
-                              max_frames=max_frames, results_dir=target / "results", progress=progress)
-        extra = {}
-        per_seed = [main["metrics"].summary()]
-        for extra_seed in range(1, seeds):
-            run = evaluate_model(model, config, split=split, detections=detections, seed=base_seed + extra_seed,
-                                 max_frames=max_frames, progress=progress)
-            per_seed.append(run["metrics"].summary())
-        if seeds > 1:
-            stats = summarize_seeds(per_seed)
-            extra[f"Mean ± std over {seeds} evaluation seeds ({base_seed}…{base_seed + seeds - 1}), NOCS IoU"] = \
-                _seed_table(stats)
-            (target / "metrics_seeds.json").write_text(json.dumps(stats, indent=2, ensure_ascii=False))
-            summary.setdefault("seeds", {})[label] = stats
-        if fixed_keep_sets:
-            fixed = evaluate_model(model, config, split=split, detections=detections, seed=base_seed,
-                                   max_frames=max_frames, progress=progress, fixed_keep_sets=True)
-            fixed_summary = fixed["metrics"].summary()
-            rows = {f"random keep-sets (seed {base_seed})": per_seed[0]["mean"],
-                    "fixed keep-sets (exported default)": fixed_summary["mean"]}
-            extra["Pooling keep-sets: random per frame vs the exported graph's fixed default (NOCS IoU, mean)"] = \
-                _rows_table(rows)
-            (target / "metrics_fixed_keep_sets.json").write_text(
-                json.dumps(fixed_summary, indent=2, ensure_ascii=False))
-            summary.setdefault("fixed_keep_sets", {})[label] = fixed_summary
-        if outlier_ratios:
-            curve = {}
-            for ratio in outlier_ratios:
-                run = main if ratio == 0 else evaluate_model(
-                    model, config, split=split, detections=detections, seed=base_seed, max_frames=max_frames,
-                    outlier_ratio=ratio, progress=progress)
-                curve[float(ratio)] = run["metrics"].summary()["mean"]
+        curve = _evaluate_checkpoint(load_model(checkpoint, device=device), config, study, target, label, summary)
+        if curve:
             outlier_results[label] = curve
-        if visualize:
-            overlays = render_overlays(config, main["frames"], target / "overlays", visualize, split)
-            if overlays:
-                extra["Qualitative results (ground truth white, prediction green)"] = "\n".join(
-                    f"![{p.stem}](overlays/{p.name})" for p in overlays)
-        report = write_report(target, main["metrics"], main["box_metrics"], title=f"hspose evaluation: {label}",
-                              extra_sections=extra, speed=main["speed"])
-        print(format_table(main["metrics"], main["box_metrics"]))
-        print(f"report: {report}")
-        summary.setdefault("reports", {})[label] = str(report)
-        summary.setdefault("speed", {})[label] = main["speed"]
-        summary.setdefault("metrics", {})[label] = main["metrics"].summary()
     if outlier_results:
-        keys = ["IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm"]
-        plot = plot_metric_vs_outlier_ratio(outlier_results, keys, out_dir / "outlier_robustness.png")
-        (out_dir / "outlier_robustness.json").write_text(
-            json.dumps({k: {str(r): v for r, v in c.items()} for k, c in outlier_results.items()}, indent=2,
-                       ensure_ascii=False))
-        summary["outlier_plot"] = str(plot)
-        summary["outliers"] = outlier_results
+        _write_outlier_study(out_dir, outlier_results, summary)
     (out_dir / "evaluate_summary.json").write_text(json.dumps(summary, indent=2, ensure_ascii=False, default=str))
     return summary

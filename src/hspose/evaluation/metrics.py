@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -318,7 +319,17 @@ def _pose_matching(rot, shift, pair_ok, pred_exists, degrees, shifts, chunk=1024
     return out
 
 
-def _stack_frames(frames: Iterable[Mapping]):
+class _Rows(NamedTuple):
+    """Every GT (or prediction) row of all frames, concatenated in frame order."""
+
+    frame: np.ndarray     # (R,) int64 frame index
+    category: np.ndarray  # (R,) int64, 0-based
+    rt: np.ndarray        # (R, 4, 4) float
+    scale: np.ndarray     # (R, 3) float
+    extra: np.ndarray     # (R,) GT: handle visibility (int64); predictions: score (float)
+
+
+def _stack_frames(frames: Iterable[Mapping]) -> tuple[int, _Rows, _Rows]:
     gt_parts, pred_parts = [], []
     n_frames = 0
     for index, frame in enumerate(frames):
@@ -336,21 +347,140 @@ def _stack_frames(frames: Iterable[Mapping]):
         arrays = [part[j] for part in parts]
         return np.concatenate(arrays).astype(dtype) if arrays else np.zeros(shape, dtype)
 
-    gt = [
-        cat(gt_parts, 0, (0,), np.int64),
-        cat(gt_parts, 1, (0,), np.int64),
-        cat(gt_parts, 2, (0, 4, 4), float),
-        cat(gt_parts, 3, (0, 3), float),
-        cat(gt_parts, 4, (0,), np.int64),
-    ]
-    pred = [
-        cat(pred_parts, 0, (0,), np.int64),
-        cat(pred_parts, 1, (0,), np.int64),
-        cat(pred_parts, 2, (0, 4, 4), float),
-        cat(pred_parts, 3, (0, 3), float),
-        cat(pred_parts, 4, (0,), float),
-    ]
+    layout = [((0,), np.int64), ((0,), np.int64), ((0, 4, 4), float), ((0, 3), float)]
+    gt = _Rows(*(cat(gt_parts, j, shape, dtype) for j, (shape, dtype) in enumerate(layout)),
+               cat(gt_parts, 4, (0,), np.int64))
+    pred = _Rows(*(cat(pred_parts, j, shape, dtype) for j, (shape, dtype) in enumerate(layout)),
+                 cat(pred_parts, 4, (0,), float))
     return n_frames, gt, pred
+
+
+class _Grouping(NamedTuple):
+    """GT and predictions arranged by (frame, category) group: the unit inside which they match."""
+
+    keys: np.ndarray      # (G,) frame * NUM_CATEGORIES + category of each group, ascending
+    gt_order: np.ndarray  # GT rows in group order (a group's GT keep their order)
+    pr_order: np.ndarray  # prediction rows in group order, score-descending inside a group
+    gt_group: np.ndarray  # group of each row of gt_order
+    pr_group: np.ndarray  # group of each row of pr_order
+    groups: _Groups
+
+
+def _group(gt: _Rows, pred: _Rows) -> _Grouping:
+    gt_key = gt.frame * NUM_CATEGORIES + gt.category
+    pr_key = pred.frame * NUM_CATEGORIES + pred.category
+    gt_order = np.argsort(gt_key, kind="stable")
+    pr_order = np.lexsort((-np.arange(pr_key.shape[0]), -pred.extra, pr_key))
+    keys, inverse = np.unique(np.concatenate([gt_key, pr_key]), return_inverse=True)
+    gt_group, pr_group = inverse[: gt_key.shape[0]][gt_order], inverse[gt_key.shape[0] :][pr_order]
+    return _Grouping(keys, gt_order, pr_order, gt_group, pr_group, _Groups(pr_group, gt_group, keys.shape[0]))
+
+
+class _Pairs(NamedTuple):
+    """Every same-group (prediction, GT) pair and the padded (groups, preds, GT) grid of their IoUs."""
+
+    pi: np.ndarray           # (Q,) index into grouping.pr_order
+    gi: np.ndarray           # (Q,) index into grouping.gt_order
+    p_rows: np.ndarray       # (Q,) prediction row
+    g_rows: np.ndarray       # (Q,) GT row
+    category: np.ndarray     # (Q,) the GT's category
+    iou_pad: np.ndarray      # (G, Pm, Gm) float32, -inf where no pair (or a NaN IoU)
+    pred_exists: np.ndarray  # (G, Pm) bool
+    gt_exists: np.ndarray    # (G, Gm) bool
+
+
+def _pair_overlaps(grouping: _Grouping, gt: _Rows, pred: _Rows, iou: str) -> _Pairs:
+    """Overlaps of every same-group pair (float32 storage, as the reference)."""
+    groups = grouping.groups
+    pi, gi = _pairs(grouping.pr_group, grouping.gt_group, groups.n)
+    p_rows, g_rows = grouping.pr_order[pi], grouping.gt_order[gi]
+    cls = gt.category[g_rows]
+    symmetric = np.isin(cls, _Y_SYMMETRIC) | ((cls == MUG_ID) & (gt.extra[g_rows] == 0))
+    iou_fn = nocs_iou if iou == "nocs" else box_iou
+    pair_iou = iou_fn(pred.rt[p_rows], pred.scale[p_rows], gt.rt[g_rows], gt.scale[g_rows], symmetric)
+    pair_iou = pair_iou.astype(np.float32)
+    shape = (groups.n, max(groups.p_max, 1), max(groups.g_max, 1))
+    iou_pad = np.full(shape, -np.inf, np.float32)
+    iou_pad[grouping.pr_group[pi], groups.pred_rank[pi], groups.gt_rank[gi]] = np.where(
+        np.isnan(pair_iou), -np.inf, pair_iou
+    )
+    pred_exists = np.arange(shape[1])[None, :] < groups.pred_count[:, None]
+    gt_exists = np.arange(shape[2])[None, :] < groups.gt_count[:, None]
+    return _Pairs(pi, gi, p_rows, g_rows, cls, iou_pad, pred_exists, gt_exists)
+
+
+def _pose_candidates(grouping: _Grouping, pairs: _Pairs, use_matches: bool, iou_threshold: float):
+    """(G, Pm), (G, Gm) bool: the predictions and GT that enter the pose stage.
+
+    With ``use_matches``, those matched to each other at IoU > ``iou_threshold``; else all of them.
+    """
+    if not use_matches:
+        return pairs.pred_exists, pairs.gt_exists
+    threshold = np.array([iou_threshold], dtype=np.float64)
+    pose_pred, pose_gt = _iou_matching(pairs.iou_pad, pairs.pred_exists, threshold, grouping.groups.gt_count)
+    return pose_pred[..., 0], pose_gt[..., 0]
+
+
+def _pose_hits(grouping: _Grouping, pairs: _Pairs, gt: _Rows, pred: _Rows, pose_pred, pose_gt,
+               degrees_all, shifts_all) -> np.ndarray:
+    """(G, Pm, D, S) bool: prediction matched by pose at each (degree, shift), among the pose candidates.
+
+    Unmatched predictions and GT leave the pose stage; the survivors keep their relative order
+    and are compacted to the left of a smaller padded grid.
+    """
+    groups, pi, gi = grouping.groups, pairs.pi, pairs.gi
+    pair_group = grouping.pr_group[pi]
+    new_p = np.cumsum(pose_pred, axis=1) - 1
+    new_g = np.cumsum(pose_gt, axis=1) - 1
+    keep = pose_pred[pair_group, groups.pred_rank[pi]] & pose_gt[pair_group, groups.gt_rank[gi]]
+    rot_pair, shift_pair = pose_errors(
+        pred.rt[pairs.p_rows[keep]], gt.rt[pairs.g_rows[keep]], pairs.category[keep], gt.extra[pairs.g_rows[keep]]
+    )
+    pose_shape = (
+        groups.n,
+        max(int(pose_pred.sum(1).max(initial=0)), 1),
+        max(int(pose_gt.sum(1).max(initial=0)), 1),
+    )
+    rot = np.full(pose_shape, np.inf)
+    shift = np.full(pose_shape, np.inf)
+    pair_ok = np.zeros(pose_shape, bool)
+    at = (
+        pair_group[keep],
+        new_p[pair_group[keep], groups.pred_rank[pi][keep]],
+        new_g[pair_group[keep], groups.gt_rank[gi][keep]],
+    )
+    rot[at], shift[at], pair_ok[at] = rot_pair, shift_pair, True
+    compact_exists = np.arange(pose_shape[1])[None, :] < pose_pred.sum(axis=1)[:, None]
+    compact_hit = _pose_matching(rot, shift, pair_ok, compact_exists, degrees_all, shifts_all)
+    pose_hit = np.zeros((groups.n, pairs.iou_pad.shape[1], degrees_all.shape[0], shifts_all.shape[0]), bool)
+    gi_, pi_ = np.nonzero(pose_pred)
+    pose_hit[gi_, pi_] = compact_hit[gi_, new_p[gi_, pi_]]
+    return pose_hit
+
+
+def _average_precisions(grouping: _Grouping, gt: _Rows, pred: _Rows, pred_iou_hit, pose_pred, pose_gt, pose_hit):
+    """AP per category over all frames, and their mean as the last row: (C + 1, T), (C + 1, D, S)."""
+    pr_group, pr_rank = grouping.pr_group, grouping.groups.pred_rank
+    n_deg, n_shift = pose_hit.shape[2:]
+    group_cls = grouping.keys % NUM_CATEGORIES
+    iou_ap = np.zeros((NUM_CATEGORIES + 1, pred_iou_hit.shape[2]))
+    pose_ap = np.zeros((NUM_CATEGORIES + 1, n_deg, n_shift))
+    sorted_scores = pred.extra[grouping.pr_order]
+    position = np.arange(grouping.pr_order.shape[0])  # concatenation order: frame, then score-descending
+    num_gt = np.bincount(gt.category, minlength=NUM_CATEGORIES)
+    for c in range(NUM_CATEGORIES):
+        sel = np.flatnonzero(group_cls[pr_group] == c)
+        order = sel[_descending(sorted_scores[sel], position[sel])]
+        tp = pred_iou_hit[pr_group[order], pr_rank[order]]
+        iou_ap[c] = average_precision(tp, int(num_gt[c]))
+        in_pose = pose_pred[pr_group[order], pr_rank[order]]
+        order_pose = order[in_pose]
+        tp_pose = pose_hit[pr_group[order_pose], pr_rank[order_pose]].reshape(order_pose.shape[0], n_deg * n_shift)
+        n_gt_pose = int(pose_gt[group_cls == c].sum())
+        pose_ap[c] = average_precision(tp_pose, n_gt_pose).reshape(n_deg, n_shift)
+    iou_ap[-1] = iou_ap[:-1].mean(axis=0)
+    pose_ap[-1] = pose_ap[:-1].mean(axis=0)
+    return iou_ap, pose_ap
 
 
 def _thresholds(values, default, name) -> np.ndarray:
@@ -385,116 +515,23 @@ def compute_nocs_map(
     """
     if iou not in ("nocs", "box"):
         raise ValueError(f"iou must be 'nocs' or 'box', got {iou!r}")
-    degrees = _thresholds(degree_thresholds, HSPOSE_DEGREE_THRESHOLDS, "degree_thresholds")
-    shifts = _thresholds(shift_thresholds, HSPOSE_SHIFT_THRESHOLDS, "shift_thresholds")
     ious = _thresholds(iou_thresholds, HSPOSE_IOU_THRESHOLDS, "iou_thresholds")
-    degrees_all = np.append(degrees, NO_LIMIT_DEGREE)
-    shifts_all = np.append(shifts, NO_LIMIT_SHIFT_CM)
+    degrees_all = np.append(_thresholds(degree_thresholds, HSPOSE_DEGREE_THRESHOLDS, "degree_thresholds"),
+                            NO_LIMIT_DEGREE)
+    shifts_all = np.append(_thresholds(shift_thresholds, HSPOSE_SHIFT_THRESHOLDS, "shift_thresholds"),
+                           NO_LIMIT_SHIFT_CM)
 
     n_frames, gt, pred = _stack_frames(frames)
-    gt_frame, gt_cls, gt_rt, gt_scale, gt_vis = gt
-    pr_frame, pr_cls, pr_rt, pr_scale, pr_score = pred
-    gt_vis = np.where(gt_cls == MUG_ID, gt_vis, 1)  # the driver forces 1 for non-mugs
-
-    # Groups = (frame, category). GT keep their order; predictions go score-descending.
-    gt_key = gt_frame * NUM_CATEGORIES + gt_cls
-    pr_key = pr_frame * NUM_CATEGORIES + pr_cls
-    gt_order = np.argsort(gt_key, kind="stable")
-    pr_order = np.lexsort((-np.arange(pr_key.shape[0]), -pr_score, pr_key))
-    keys, inverse = np.unique(np.concatenate([gt_key, pr_key]), return_inverse=True)
-    gt_group_all, pr_group_all = inverse[: gt_key.shape[0]], inverse[gt_key.shape[0] :]
-    gt_group, pr_group = gt_group_all[gt_order], pr_group_all[pr_order]
-    n_groups = keys.shape[0]
-    groups = _Groups(pr_group, gt_group, n_groups)
-
-    # Overlaps of every same-group pair (float32 storage, as the reference).
-    pi, gi = _pairs(pr_group, gt_group, n_groups)
-    p_rows, g_rows = pr_order[pi], gt_order[gi]
-    cls = gt_cls[g_rows]
-    symmetric = np.isin(cls, _Y_SYMMETRIC) | ((cls == MUG_ID) & (gt_vis[g_rows] == 0))
-    iou_fn = nocs_iou if iou == "nocs" else box_iou
-    pair_iou = iou_fn(pr_rt[p_rows], pr_scale[p_rows], gt_rt[g_rows], gt_scale[g_rows], symmetric)
-    pair_iou = pair_iou.astype(np.float32)
-
-    shape = (n_groups, max(groups.p_max, 1), max(groups.g_max, 1))
-    pair_group = pr_group[pi]
-    iou_pad = np.full(shape, -np.inf, np.float32)
-    iou_pad[pair_group, groups.pred_rank[pi], groups.gt_rank[gi]] = np.where(
-        np.isnan(pair_iou), -np.inf, pair_iou
-    )
-    pred_exists = np.arange(shape[1])[None, :] < groups.pred_count[:, None]
-    gt_exists = np.arange(shape[2])[None, :] < groups.gt_count[:, None]
-
-    pred_iou_hit, _ = _iou_matching(iou_pad, pred_exists, ious, groups.gt_count)
-    pose_thr = np.array([iou_pose_threshold], dtype=np.float64)
-    if use_matches_for_pose:
-        pose_pred, pose_gt = _iou_matching(iou_pad, pred_exists, pose_thr, groups.gt_count)
-        pose_pred, pose_gt = pose_pred[..., 0], pose_gt[..., 0]
-    else:
-        pose_pred, pose_gt = pred_exists, gt_exists
-
-    # Unmatched predictions and GT leave the pose stage; the survivors keep their relative order
-    # and are compacted to the left of a smaller padded grid.
-    new_p = np.cumsum(pose_pred, axis=1) - 1
-    new_g = np.cumsum(pose_gt, axis=1) - 1
-    keep = pose_pred[pair_group, groups.pred_rank[pi]] & pose_gt[pair_group, groups.gt_rank[gi]]
-    rot_pair, shift_pair = pose_errors(
-        pr_rt[p_rows[keep]], gt_rt[g_rows[keep]], cls[keep], gt_vis[g_rows[keep]]
-    )
-    pose_shape = (
-        n_groups,
-        max(int(pose_pred.sum(1).max(initial=0)), 1),
-        max(int(pose_gt.sum(1).max(initial=0)), 1),
-    )
-    rot = np.full(pose_shape, np.inf)
-    shift = np.full(pose_shape, np.inf)
-    pair_ok = np.zeros(pose_shape, bool)
-    at = (
-        pair_group[keep],
-        new_p[pair_group[keep], groups.pred_rank[pi][keep]],
-        new_g[pair_group[keep], groups.gt_rank[gi][keep]],
-    )
-    rot[at], shift[at], pair_ok[at] = rot_pair, shift_pair, True
-    compact_exists = np.arange(pose_shape[1])[None, :] < pose_pred.sum(axis=1)[:, None]
-    compact_hit = _pose_matching(rot, shift, pair_ok, compact_exists, degrees_all, shifts_all)
-    pose_hit = np.zeros((n_groups, shape[1], degrees_all.shape[0], shifts_all.shape[0]), bool)
-    gi_, pi_ = np.nonzero(pose_pred)
-    pose_hit[gi_, pi_] = compact_hit[gi_, new_p[gi_, pi_]]
-
-    # AP per category over all frames.
-    pr_rank = groups.pred_rank
-    group_cls = keys % NUM_CATEGORIES
-    iou_ap = np.zeros((NUM_CATEGORIES + 1, ious.shape[0]))
-    pose_ap = np.zeros((NUM_CATEGORIES + 1, degrees_all.shape[0], shifts_all.shape[0]))
-    sorted_scores = pr_score[pr_order]
-    position = np.arange(pr_order.shape[0])  # concatenation order: frame, then score-descending
-    num_gt = np.bincount(gt_cls, minlength=NUM_CATEGORIES)
-    num_pred = np.bincount(pr_cls, minlength=NUM_CATEGORIES)
-    for c in range(NUM_CATEGORIES):
-        sel = np.flatnonzero(group_cls[pr_group] == c)
-        order = sel[_descending(sorted_scores[sel], position[sel])]
-        tp = pred_iou_hit[pr_group[order], pr_rank[order]]
-        iou_ap[c] = average_precision(tp, int(num_gt[c]))
-        in_pose = pose_pred[pr_group[order], pr_rank[order]]
-        order_pose = order[in_pose]
-        tp_pose = pose_hit[pr_group[order_pose], pr_rank[order_pose]].reshape(
-            order_pose.shape[0], degrees_all.shape[0] * shifts_all.shape[0]
-        )
-        n_gt_pose = int(pose_gt[group_cls == c].sum())
-        pose_ap[c] = average_precision(tp_pose, n_gt_pose).reshape(degrees_all.shape[0], shifts_all.shape[0])
-    iou_ap[-1] = iou_ap[:-1].mean(axis=0)
-    pose_ap[-1] = pose_ap[:-1].mean(axis=0)
-    log.debug(
-        "NOCS mAP (%s IoU) over %d frames, %d GT, %d predictions", iou, n_frames, gt_cls.size, pr_cls.size
-    )
-    return NocsMetrics(
-        iou_ap=iou_ap,
-        pose_ap=pose_ap,
-        iou_thresholds=ious,
-        degree_thresholds=degrees_all,
-        shift_thresholds=shifts_all,
-        iou=iou,
-        num_frames=n_frames,
-        num_gt=num_gt,
-        num_pred=num_pred,
-    )
+    gt = gt._replace(extra=np.where(gt.category == MUG_ID, gt.extra, 1))  # the driver forces 1 for non-mugs
+    grouping = _group(gt, pred)
+    pairs = _pair_overlaps(grouping, gt, pred, iou)
+    pred_iou_hit, _ = _iou_matching(pairs.iou_pad, pairs.pred_exists, ious, grouping.groups.gt_count)
+    pose_pred, pose_gt = _pose_candidates(grouping, pairs, use_matches_for_pose, iou_pose_threshold)
+    pose_hit = _pose_hits(grouping, pairs, gt, pred, pose_pred, pose_gt, degrees_all, shifts_all)
+    iou_ap, pose_ap = _average_precisions(grouping, gt, pred, pred_iou_hit, pose_pred, pose_gt, pose_hit)
+    log.debug("NOCS mAP (%s IoU) over %d frames, %d GT, %d predictions", iou, n_frames, gt.category.size,
+              pred.category.size)
+    return NocsMetrics(iou_ap=iou_ap, pose_ap=pose_ap, iou_thresholds=ious, degree_thresholds=degrees_all,
+                       shift_thresholds=shifts_all, iou=iou, num_frames=n_frames,
+                       num_gt=np.bincount(gt.category, minlength=NUM_CATEGORIES),
+                       num_pred=np.bincount(pred.category, minlength=NUM_CATEGORIES))

@@ -1,4 +1,4 @@
-"""Pinhole camera intrinsics as data (the REAL275 and CAMERA25 cameras, or any user K)."""
+"""Pinhole camera intrinsics as data (the REAL275 and CAMERA25 cameras, or any user K), back-projection."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Intrinsics", "REAL275", "CAMERA25"]
+__all__ = ["Intrinsics", "REAL275", "CAMERA25", "backproject"]
 
 
 @dataclass(frozen=True)
@@ -91,3 +91,39 @@ class Intrinsics:
 
 REAL275 = Intrinsics(591.0125, 590.16775, 322.525, 244.11084, 640, 480)
 CAMERA25 = Intrinsics(577.5, 577.5, 319.5, 239.5, 640, 480)
+
+
+def _as_K(K) -> np.ndarray:
+    if isinstance(K, Intrinsics):
+        return K.as_matrix()
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be an Intrinsics or a (3, 3) matrix, got shape {K.shape}")
+    return K
+
+
+def backproject(depth_m: np.ndarray, K, mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points of the valid pixels, row-major order.
+
+    Args:
+        depth_m: (H, W) depth in metres; NaN, inf and values <= 0 are invalid.
+        K: ``Intrinsics`` or (3, 3) matrix.
+        mask: optional (H, W) bool, pixels to keep.
+    Returns:
+        (N, 3) float32, x = (u − cx)·z/fx, y = (v − cy)·z/fy.
+    """
+    depth_m = np.asarray(depth_m)
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {depth_m.shape}")
+    K = _as_K(K)
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != depth_m.shape:
+            raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth_m.shape}")
+        valid &= mask.astype(bool)
+    v, u = np.nonzero(valid)
+    z = depth_m[v, u].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=-1).astype(np.float32)

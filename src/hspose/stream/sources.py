@@ -24,9 +24,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hspose.data.camera import Intrinsics, load_depth_input, read_color
-from hspose.data.layout import natural_key
+from hspose.data.images import load_depth_input, read_color
 from hspose.extras import require
+from hspose.geometry.camera import Intrinsics
+from hspose.nocs_layout import natural_key
 
 __all__ = ["Frame", "BadFrame", "folder_pairs", "folder_frames", "RealSenseSource"]
 

@@ -17,6 +17,20 @@ from hspose.categories import MUG_ID, to_nocs_class_id
 from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.geometry.mug import mug_recentring, recentre_mug_pose
 from hspose.nocs_label import TruthRow, label_dict, similarity_matrix
+from hspose.nocs_layout import (
+    COLOR,
+    COORD,
+    DEPTH,
+    MASK,
+    META,
+    TRUTH,
+    default_detections_dir,
+    detection_name,
+    frame_image_path,
+    gt_pickle_path,
+    scene_frame_rel,
+)
+from hspose.nocs_layout import frame_prefix as layout_frame_prefix
 
 from . import writer
 from .detections import simulate_detections
@@ -33,12 +47,13 @@ __all__ = ["FrameMaker", "FrameKey", "RigidPose", "RenderedView", "VisibleObject
 SPLIT_CODES = {"train": 1, "test": 2}
 MIN_PIXELS = 64  # SPD drops instances with fewer depth pixels; truth follows the same rule
 IMAGE_STYLES = {"color": "photo", "depth": "photo", "mask": "runs", "coord": "labels"}  # writer.PNG_STYLES
+_IMAGE_SUFFIXES = {"color": COLOR, "depth": DEPTH, "mask": MASK, "coord": COORD}
 
 
 def frame_prefix(out_dir: Path, split: str, index: int, frames_per_scene: int) -> tuple[Path, int, int]:
     """(``DIR/Real/<split>/scene_<k>/<ffff>``, scene k (1-based), frame within the scene)."""
     scene, frame = index // frames_per_scene + 1, index % frames_per_scene
-    return Path(out_dir) / "Real" / split / f"scene_{scene}" / f"{frame:04d}", scene, frame
+    return layout_frame_prefix(out_dir, "Real", scene_frame_rel(split, scene, frame)), scene, frame
 
 
 class FrameKey(NamedTuple):
@@ -192,7 +207,7 @@ class FrameMaker:
 
     def _test_files(self, key: FrameKey, visible: list[VisibleObject], depth_mm, distractor_masks, truth, rng):
         """The NOCS GT pickle (original mug frame) and the simulated detections (label poses)."""
-        rel = f"Real/{key.split}/scene_{key.scene}/{key.frame:04d}"
+        rel = frame_image_path("Real", scene_frame_rel(key.split, key.scene, key.frame))
         n = len(visible)
         class_ids = np.asarray(truth["class_ids"], np.int32)
         handle = np.asarray(truth["handle_visibility"], np.int32)
@@ -232,26 +247,19 @@ class FrameMaker:
     def write_frame(self, split: str, index: int) -> str:
         """Render frame ``index`` of ``split`` and write its files; returns 'skipped' or 'written'."""
         prefix, scene, frame = frame_prefix(self.out_dir, split, index, self.options.frames_per_scene)
-        truth_path = Path(f"{prefix}_truth.pkl")
+        truth_path = Path(f"{prefix}{TRUTH}")
         if truth_path.exists():
             return "skipped"
         data = self.render_frame(split, index)
         level = self.options.png_compression
         for key, style in IMAGE_STYLES.items():
-            writer.write_png(Path(f"{prefix}_{key}.png"), data[key], level, style)
-        writer.write_text(Path(f"{prefix}_meta.txt"), data["meta"])
+            writer.write_png(Path(f"{prefix}{_IMAGE_SUFFIXES[key]}"), data[key], level, style)
+        writer.write_text(Path(f"{prefix}{META}"), data["meta"])
         if split == "test":
-            writer.write_pickle(
-                self.out_dir / "gts" / "real_test" / f"results_real_test_scene_{scene}_{frame:04d}.pkl",
-                data["gts"],
-            )
-            writer.write_pickle(
-                self.out_dir
-                / "segmentation_results"
-                / "REAL275"
-                / f"results_test_scene_{scene}_{frame:04d}.pkl",
-                data["detections"],
-            )
+            rel = scene_frame_rel(split, scene, frame)
+            writer.write_pickle(gt_pickle_path(self.out_dir, "Real", "test", rel), data["gts"])
+            writer.write_pickle(default_detections_dir(self.out_dir, "Real", "test") / detection_name("test", rel),
+                                data["detections"])
         writer.write_pickle(truth_path, data["truth"])  # last: marks the frame finished
         return "written"
 

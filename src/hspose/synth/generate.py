@@ -21,6 +21,14 @@ import numpy as np
 import hspose
 from hspose.categories import MUG_ID, from_nocs_class_id
 from hspose.fileio import parallel_map
+from hspose.nocs_layout import (
+    SYNTH_MANIFEST,
+    TRUTH,
+    intrinsics_path,
+    model_extents_path,
+    model_mesh_path,
+    mug_handle_path,
+)
 
 from . import writer
 from .frame import FrameMaker, frame_prefix
@@ -47,15 +55,13 @@ def _work(task) -> str:
 
 def _write_models(out_dir: Path, pools: dict) -> None:
     for split in ("train", "test"):
-        folder = out_dir / "obj_models" / f"real_{split}"
         for model in pools[split]:
-            obj_path = folder / f"{model.name}.obj"
+            obj_path = model_mesh_path(out_dir, "Real", split, model.name)
             if not obj_path.exists():
                 writer.write_text(obj_path, writer.obj_text(model.vertices, model.faces))
             # NOCS's <name>.txt: the metric box extents x y z (metres).
-            writer.write_text(
-                folder / f"{model.name}.txt", " ".join(f"{v:.6f}" for v in model.extents) + "\n"
-            )
+            writer.write_text(model_extents_path(out_dir, "Real", split, model.name),
+                              " ".join(f"{v:.6f}" for v in model.extents) + "\n")
 
 
 def _write_mug_handle(out_dir: Path, frames: int, fps: int) -> None:
@@ -63,7 +69,7 @@ def _write_mug_handle(out_dir: Path, frames: int, fps: int) -> None:
     table: dict = {}
     for index in range(frames):
         prefix, scene, frame = frame_prefix(out_dir, "train", index, fps)
-        with open(f"{prefix}_truth.pkl", "rb") as f:
+        with open(f"{prefix}{TRUTH}", "rb") as f:
             truth = pickle.load(f)
         vis = [int(v) for c, v in zip(truth["class_ids"], truth["handle_visibility"])
                if from_nocs_class_id(c) == MUG_ID]
@@ -72,7 +78,7 @@ def _write_mug_handle(out_dir: Path, frames: int, fps: int) -> None:
     for scene, values in sorted(table.items()):
         handle[f"scene_{scene}"] = np.arange(len(values), dtype=np.int64)
         handle[f"scene_{scene}_res"] = np.asarray(values, np.float64)
-    writer.write_pickle(out_dir / "Real" / "train" / "mug_handle.pkl", handle)
+    writer.write_pickle(mug_handle_path(out_dir), handle)
 
 
 def _versions() -> dict:
@@ -185,12 +191,12 @@ def generate_dataset(
     out_dir = Path(out_dir)
     intr = INTRINSICS[intrinsics].scaled(opts.width, opts.height)
     recorded = {"seed": int(seed), "intrinsics": intrinsics, "options": dataclasses.asdict(opts)}
-    manifest_path = out_dir / "manifest.json"
+    manifest_path = out_dir / SYNTH_MANIFEST
     _check_settings(manifest_path, recorded)
     start = time.perf_counter()
     pools = _pools(int(seed), opts.train_instances, opts.test_instances, opts.distractor_models)
     _write_models(out_dir, pools)
-    writer.write_json(out_dir / "intrinsics.json", intr.as_dict())
+    writer.write_json(intrinsics_path(out_dir), intr.as_dict())
     tasks = [("train", i) for i in range(train_frames)] + [("test", i) for i in range(test_frames)]
     maker = FrameMaker(out_dir, seed, intr, opts, pools)
     status = {"written": 0, "skipped": 0}

@@ -8,6 +8,7 @@ import numpy as np
 from PIL import Image
 
 from hspose.fileio import atomic_write
+from hspose.nocs_layout import COLOR, COORD, DEPTH, MASK
 
 __all__ = ["make_montage"]
 
@@ -38,10 +39,10 @@ def make_montage(frame_prefixes: list[str | Path], out_png: str | Path, tile_wid
     rows = []
     for prefix in frame_prefixes:
         prefix = str(prefix)
-        color = np.asarray(Image.open(f"{prefix}_color.png").convert("RGB"))
-        depth = np.asarray(Image.open(f"{prefix}_depth.png"))
-        mask = np.asarray(Image.open(f"{prefix}_mask.png").convert("RGB"))[:, :, 2]
-        coord = np.asarray(Image.open(f"{prefix}_coord.png").convert("RGB")).copy()
+        color = np.asarray(Image.open(f"{prefix}{COLOR}").convert("RGB"))
+        depth = np.asarray(Image.open(f"{prefix}{DEPTH}"))
+        mask = np.asarray(Image.open(f"{prefix}{MASK}").convert("RGB"))[:, :, 2]
+        coord = np.asarray(Image.open(f"{prefix}{COORD}").convert("RGB")).copy()
         coord[mask == 255] = 0
         tiles = [color, _depth_colors(depth), _mask_colors(mask), coord]
         h = int(round(tile_width * color.shape[0] / color.shape[1]))

@@ -13,9 +13,9 @@ import logging
 import os
 from pathlib import Path
 
-from hspose.data.layout import PREPARE_STATE_DIR, file_stamp, label_path
 from hspose.data.nocs import read_label
 from hspose.fileio import parallel_map
+from hspose.nocs_layout import file_stamp, label_path, shard_journal_path
 
 __all__ = ["journal_path", "read_journal", "stamps", "stale_reason", "frames_to_do"]
 
@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 
 
 def journal_path(root: Path, shard: tuple[int, int]) -> Path:
-    return root / PREPARE_STATE_DIR / f"shard-{shard[0]}-of-{shard[1]}.jsonl"
+    return shard_journal_path(root, shard)
 
 
 def read_journal(path: Path) -> dict:

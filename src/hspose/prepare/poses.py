@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hspose.data.camera import backproject
-from hspose.data.geometry import ransac_similarity, refine_pose, solve_pnp
+from hspose.geometry.camera import backproject
+from hspose.prepare.solvers import ransac_similarity, refine_pose, solve_pnp
 
 __all__ = ["fit_similarity", "fit_pnp", "match_gt"]
 

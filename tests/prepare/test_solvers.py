@@ -1,8 +1,9 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hspose.data.camera import REAL275
-from hspose.data.geometry import farthest_point_sampling, ransac_similarity, solve_pnp, umeyama
+from hspose.geometry.camera import REAL275
+from hspose.prepare.meshes import farthest_point_sampling
+from hspose.prepare.solvers import ransac_similarity, solve_pnp, umeyama
 
 
 def _pose(seed):

@@ -11,12 +11,21 @@ from pathlib import Path
 import numpy as np
 
 from hspose.categories import CATEGORIES, MUG_ID
-from hspose.data.geometry import farthest_point_sampling, load_obj, sample_surface
-from hspose.data.layout import MODEL_PICKLES, NOCS_SUBSETS, SPLITS, model_dir, mug_meta_path
 from hspose.data.nocs import read_mug_meta
-from hspose.data.prepare_frames import PrepareConfig, frame_seed
 from hspose.fileio import atomic_write_pickle, parallel_map
 from hspose.geometry.mug import mug_recentring
+from hspose.nocs_layout import (
+    CAMERA_MESH,
+    MESH,
+    MODEL_PICKLES,
+    SPLITS,
+    model_dir,
+    model_extents_path,
+    model_subset_dir,
+    mug_meta_path,
+)
+from hspose.prepare.frames import PrepareConfig, frame_seed
+from hspose.prepare.meshes import farthest_point_sampling, load_obj, sample_surface
 
 __all__ = ["prepare_models"]
 
@@ -27,10 +36,11 @@ def _model_sources(root: Path):
     """(pickle name, model name, obj path, extents or None, is_mug) for every raw mesh found: Real's
     ``<subset>/<name>.obj`` with its extents, then CAMERA's ``<subset>/<synset>/<name>/model.obj``."""
     for key in (k for k in SPLITS if k[0] == "Real"):
-        for obj in sorted((model_dir(root) / NOCS_SUBSETS[key]).glob("*.obj")):
-            yield MODEL_PICKLES[key], obj.stem, obj, obj.with_suffix(".txt"), obj.stem.startswith("mug")
+        for obj in sorted(model_subset_dir(root, *key).glob(f"*{MESH}")):
+            yield (MODEL_PICKLES[key], obj.stem, obj, model_extents_path(root, *key, obj.stem),
+                   obj.stem.startswith("mug"))
     for key in (k for k in SPLITS if k[0] == "CAMERA"):
-        for obj in sorted((model_dir(root) / NOCS_SUBSETS[key]).glob("*/*/model.obj")):
+        for obj in sorted(model_subset_dir(root, *key).glob(f"*/*/{CAMERA_MESH}")):
             synset, name = obj.parent.parent.name, obj.parent.name
             yield MODEL_PICKLES[key], name, obj, None, synset == MUG_SYNSET
 

@@ -1,7 +1,7 @@
 """``prepare``'s frame stage: one raw NOCS frame → its ``_label.pkl`` (nocs.md §3).
 
 The steps of :func:`process_frame`, one function each: read the images and meta, select the
-instances (class, model, box, depth pixels), fit each pose (:mod:`hspose.data.prepare_poses`),
+instances (class, model, box, depth pixels), fit each pose (:mod:`hspose.prepare.poses`),
 derive a mug's handle visibility, re-centre mugs (:func:`hspose.geometry.recentre_mug_pose`) and
 write the label (:func:`hspose.data.nocs.write_label`). Every frame's randomness comes from
 :func:`frame_seed`, so the labels do not depend on sharding, workers or order.
@@ -17,18 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hspose.categories import MUG_ID, NUM_CATEGORIES, from_nocs_class_id
-from hspose.data.camera import load_depth
-from hspose.data.layout import (
-    COORD,
-    DEPTH,
-    MASK,
-    META,
-    MODEL_PICKLES,
-    NOCS_SUBSETS,
-    TEST_SPLITS,
-    frame_file,
-    label_path,
-)
+from hspose.data.images import load_depth
 from hspose.data.nocs import (
     BACKGROUND_ID,
     MetaEntry,
@@ -41,10 +30,22 @@ from hspose.data.nocs import (
     read_meta,
     write_label,
 )
-from hspose.data.prepare_journal import stamps
-from hspose.data.prepare_poses import fit_pnp, fit_similarity, match_gt
 from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.geometry.mug import recentre_mug_pose
+from hspose.nocs_layout import (
+    COORD,
+    DEPTH,
+    MASK,
+    META,
+    MODEL_PICKLES,
+    TEST_SPLITS,
+    frame_file,
+    frame_prefix,
+    gt_pickle_names,
+    label_path,
+)
+from hspose.prepare.journal import stamps
+from hspose.prepare.poses import fit_pnp, fit_similarity, match_gt
 
 __all__ = ["PrepareConfig", "FrameContext", "frame_seed", "derive_handle_visibility", "process_frame",
            "set_context", "input_files", "FRAME_INPUTS"]
@@ -111,8 +112,7 @@ def set_context(context: FrameContext) -> None:
 def gt_candidates(context: FrameContext, source: str, split: str, rel: str) -> list[Path]:
     """The NOCS GT pickles of test frame ``rel`` in the context's GT folders: SPD's ``nocs_results``
     name them ``results_<split>_…``, NOCS's ``gts`` ``results_<subset>_…`` (one name for CAMERA val)."""
-    scene, frame = rel.split("/")[-2:]
-    names = dict.fromkeys(f"results_{name}_{scene}_{frame}.pkl" for name in (split, NOCS_SUBSETS[(source, split)]))
+    names = gt_pickle_names(source, split, rel)
     out = []
     for folder in context.gt_dirs.get((source, split), []):
         out.extend(folder / n for n in names if (folder / n).is_file())
@@ -158,7 +158,7 @@ class FittedPose(NamedTuple):
 def process_frame(task):
     source, split, rel = task
     context = _CONTEXT
-    prefix = context.root / source / rel
+    prefix = frame_prefix(context.root, source, rel)
     record = {
         "source": source,
         "split": split,

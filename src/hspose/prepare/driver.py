@@ -8,9 +8,9 @@ the reason. Parallel over frames, shardable (``shard=(i, n)`` takes frames i, i+
 (a journal per shard under ``ROOT/.hspose_prepare/``). A tree that is already preprocessed (list
 files and model pickles, no journal, no raw coordinate maps) is only validated.
 
-This module is the driver; the stages live beside it: :mod:`~hspose.data.prepare_models`,
-:mod:`~hspose.data.prepare_frames` (with :mod:`~hspose.data.prepare_poses`) and
-:mod:`~hspose.data.prepare_journal`.
+This module is the driver; the stages live beside it: :mod:`~hspose.prepare.models`,
+:mod:`~hspose.prepare.frames` (with :mod:`~hspose.prepare.poses`) and
+:mod:`~hspose.prepare.journal`.
 """
 
 from __future__ import annotations
@@ -21,46 +21,57 @@ from pathlib import Path
 
 import numpy as np
 
-from hspose.data.camera import intrinsics_for
-from hspose.data.layout import (
+from hspose.data.nocs import (
+    intrinsics_for,
+    read_label,
+    read_list,
+    read_model_points,
+    read_mug_handle,
+    read_mug_meta,
+    write_list,
+)
+from hspose.fileio import atomic_write_json, parallel_map
+from hspose.nocs_label import TEST_LABEL_KEYS
+from hspose.nocs_layout import (
     COLOR,
     COORD,
     DEPTH,
+    EXTENTS,
     LABEL,
     MASK,
     META,
     MODEL_PICKLES,
-    NOCS_SUBSETS,
     PREPARE_MANIFEST,
-    PREPARE_STATE_DIR,
+    PREPARE_VALIDATION,
+    SOURCES,
     SPLITS,
     TEST_SPLITS,
+    frame_prefix,
+    gt_pickle_dirs,
     list_all_path,
     list_path,
-    model_dir,
     model_pickle_path,
+    model_subset_dir,
     mug_handle_path,
     mug_meta_path,
     natural_key,
+    prepare_state_dir,
+    shard_journals,
+    shard_models_files,
+    shard_models_path,
+    source_dir,
+    split_dir,
 )
-from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_handle, read_mug_meta, write_list
-from hspose.data.prepare_frames import (
-    FrameContext,
-    PrepareConfig,
-    process_frame,
-    set_context,
-)
-from hspose.data.prepare_journal import frames_to_do, journal_path, read_journal
-from hspose.data.prepare_models import prepare_models
-from hspose.fileio import atomic_write_json, parallel_map
-from hspose.nocs_label import TEST_LABEL_KEYS
+from hspose.prepare.frames import FrameContext, PrepareConfig, process_frame, set_context
+from hspose.prepare.journal import frames_to_do, journal_path, read_journal
+from hspose.prepare.models import prepare_models
 
-__all__ = ["prepare", "prepare_models", "PrepareConfig", "SPLITS", "validate"]
+__all__ = ["prepare", "validate"]
 
 log = logging.getLogger(__name__)
 
 def _frames_on_disk(root: Path, source: str, split: str) -> list[str]:
-    base = root / source / split
+    base = split_dir(root, source, split)
     if not base.is_dir():
         return []
     prefixes = set()
@@ -77,7 +88,7 @@ def _read_extents(root: Path) -> dict:
     """Real meshes' metric box extents (``<name>.txt`` beside ``<name>.obj``), by model name."""
     out = {}
     for key in (k for k in SPLITS if k[0] == "Real"):
-        for txt in (model_dir(root) / NOCS_SUBSETS[key]).glob("*.txt"):
+        for txt in model_subset_dir(root, *key).glob(f"*{EXTENTS}"):
             try:
                 out[txt.stem] = np.loadtxt(txt).reshape(3)
             except ValueError:
@@ -87,15 +98,14 @@ def _read_extents(root: Path) -> dict:
 
 def _gt_dirs(root: Path) -> dict:
     """(source, split) of each test split → the folders holding its GT pickles, in the order read."""
-    bases = (root / "results" / "nocs_results", root.parent / "results" / "nocs_results", root / "gts")
-    return {key: [base / NOCS_SUBSETS[key] for base in bases if (base / NOCS_SUBSETS[key]).is_dir()]
+    return {key: [folder for folder in gt_pickle_dirs(root, *key) if folder.is_dir()]
             for key in SPLITS if key[1] in TEST_SPLITS}
 
 
 def _is_preprocessed(root: Path) -> bool:
-    if (root / PREPARE_STATE_DIR).is_dir():
+    if prepare_state_dir(root).is_dir():
         return False
-    present = [(s, sp) for s, sp in SPLITS if (root / s / sp).is_dir()]
+    present = [(s, sp) for s, sp in SPLITS if split_dir(root, s, sp).is_dir()]
     if not present:
         return False
     for source, split in present:
@@ -103,7 +113,7 @@ def _is_preprocessed(root: Path) -> bool:
             return False
         if not model_pickle_path(root, source, split).is_file():
             return False
-        if any((root / source / split).glob(f"*/*{COORD}")):
+        if any(split_dir(root, source, split).glob(f"*/*{COORD}")):
             return False
     return True
 
@@ -113,7 +123,7 @@ def validate(root: Path, progress: bool = True) -> dict:
     problems = []
     counts = {}
     for source, split in SPLITS:
-        if not (root / source / split).is_dir():
+        if not split_dir(root, source, split).is_dir():
             continue
         listed = list_path(root, source, split)
         try:
@@ -126,7 +136,7 @@ def validate(root: Path, progress: bool = True) -> dict:
         from tqdm import tqdm
 
         for rel in tqdm(frames, desc=f"validate {source}/{split}", disable=not progress):
-            prefix = root / source / rel
+            prefix = frame_prefix(root, source, rel)
             try:
                 label = read_label(f"{prefix}{LABEL}")
                 for suffix in (DEPTH, MASK):
@@ -167,13 +177,13 @@ def prepare(
     index, count = shard
     if not (0 <= index < count):
         raise ValueError(f"shard must be I/N with 0 <= I < N, got {index}/{count}")
-    if not any((root / s).is_dir() for s in ("CAMERA", "Real")):
+    if not any(source_dir(root, s).is_dir() for s in SOURCES):
         raise FileNotFoundError(f"{root} holds neither CAMERA/ nor Real/: not a NOCS root")
     if merge:
         return _merge(root, config)
     if _is_preprocessed(root):
         manifest = validate(root, progress)
-        atomic_write_json(root / "prepare_validation.json", manifest, indent=1)
+        atomic_write_json(root / PREPARE_VALIDATION, manifest, indent=1)
         return manifest
     dropped_models = prepare_models(root, workers=workers, config=config, progress=progress, redo=redo)
     context = _frame_context(root, config, intrinsics)
@@ -198,7 +208,7 @@ def prepare(
     manifest_extra = {"models_dropped": dropped_models, "frames_redone": redone}
     if count == 1:
         return _finish(root, [done[(t[0], t[2])] for t in tasks if (t[0], t[2]) in done], all_frames, manifest_extra)
-    atomic_write_json(root / PREPARE_STATE_DIR / f"models-{index}-of-{count}.json", manifest_extra)
+    atomic_write_json(shard_models_path(root, shard), manifest_extra)
     return {"mode": "shard", "shard": f"{index}/{count}", "frames": len(tasks)}
 
 
@@ -206,7 +216,7 @@ def _frame_context(root: Path, config: PrepareConfig, intrinsics: dict | None) -
     """What every frame task needs, read once: model points of the splits present, mug meta, GT folders."""
     models = {}
     for key in SPLITS:
-        if (root / key[0] / key[1]).is_dir():
+        if split_dir(root, *key).is_dir():
             path = model_pickle_path(root, *key)
             models[key] = read_model_points(path) if path.is_file() else {}
     meta_path, handle_path = mug_meta_path(root), mug_handle_path(root)
@@ -263,17 +273,17 @@ def _finish(root: Path, records: list[dict], all_frames: dict, extra: dict) -> d
 
 
 def _merge(root: Path, config: PrepareConfig) -> dict:
-    journals = sorted((root / PREPARE_STATE_DIR).glob("shard-*-of-*.jsonl"))
+    journals = shard_journals(root)
     if not journals:
-        raise FileNotFoundError(f"no shard journals under {root / PREPARE_STATE_DIR} to merge")
+        raise FileNotFoundError(f"no shard journals under {prepare_state_dir(root)} to merge")
     records = {}
     for path in journals:
         records.update(read_journal(path))
     extra = {"models_dropped": [], "frames_redone": []}
-    for path in sorted((root / PREPARE_STATE_DIR).glob("models-*-of-*.json")):
+    for path in shard_models_files(root):
         for key in extra:
             extra[key].extend(read_json(path).get(key, []))
-    all_frames = {key: _frames_on_disk(root, *key) for key in SPLITS if (root / key[0] / key[1]).is_dir()}
+    all_frames = {key: _frames_on_disk(root, *key) for key in SPLITS if split_dir(root, *key).is_dir()}
     return _finish(root, list(records.values()), all_frames, extra)
 
 

@@ -1,7 +1,8 @@
-"""Camera intrinsics as data, back-projection, and the NOCS depth readers.
+"""Image decoding: PNGs read in full with their file named on failure, colour images, and depth.
 
 Depth images hold integer depth units (millimetres for NOCS); ``depth_scale`` is the number of
-units per metre (1000 for NOCS) wherever a function turns depth into metres.
+units per metre (1000 for NOCS) wherever a function turns depth into metres. Back-projection is
+:func:`hspose.geometry.camera.backproject`.
 """
 
 from __future__ import annotations
@@ -10,62 +11,19 @@ from pathlib import Path
 
 import numpy as np
 
-from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
-
 __all__ = [
-    "Intrinsics",
-    "REAL275",
-    "CAMERA25",
-    "backproject",
     "decode_depth",
     "load_depth",
     "load_depth_input",
     "read_png",
     "read_color",
     "CAMERA_NO_DEPTH",
-    "intrinsics_for",
 ]
 
 # CAMERA renders write this value where no object was rendered.
 CAMERA_NO_DEPTH = 32001
 
 
-
-
-def _as_K(K) -> np.ndarray:
-    if isinstance(K, Intrinsics):
-        return K.as_matrix()
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be an Intrinsics or a (3, 3) matrix, got shape {K.shape}")
-    return K
-
-
-def backproject(depth_m: np.ndarray, K, mask: np.ndarray | None = None) -> np.ndarray:
-    """Camera-frame points of the valid pixels, row-major order.
-
-    Args:
-        depth_m: (H, W) depth in metres; NaN, inf and values <= 0 are invalid.
-        K: ``Intrinsics`` or (3, 3) matrix.
-        mask: optional (H, W) bool, pixels to keep.
-    Returns:
-        (N, 3) float32, x = (u − cx)·z/fx, y = (v − cy)·z/fy.
-    """
-    depth_m = np.asarray(depth_m)
-    if depth_m.ndim != 2:
-        raise ValueError(f"depth must be (H, W), got shape {depth_m.shape}")
-    K = _as_K(K)
-    valid = np.isfinite(depth_m) & (depth_m > 0)
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != depth_m.shape:
-            raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth_m.shape}")
-        valid &= mask.astype(bool)
-    v, u = np.nonzero(valid)
-    z = depth_m[v, u].astype(np.float64)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=-1).astype(np.float32)
 
 
 def read_png(path, what: str = "PNG image") -> np.ndarray:
@@ -169,14 +127,3 @@ def load_depth_input(path, what: str = "depth image") -> np.ndarray:
         kind = "a grey image stored as RGB (a mask?)" if grey else "a colour image (green values above 125)"
         raise ValueError(f"{path}: {kind}, not a depth image; {hint}")
     raise ValueError(f"{path}: image of shape {array.shape} and dtype {array.dtype} is not a depth image; {hint}")
-
-
-def intrinsics_for(root, source: str) -> Intrinsics:
-    """``ROOT/intrinsics.json`` when present (entry ``source`` if it has several), else the standard
-    REAL275 (``source`` "Real") or CAMERA25 ("CAMERA") intrinsics."""
-    if source not in ("Real", "CAMERA"):
-        raise ValueError(f"source must be 'Real' or 'CAMERA', got {source!r}")
-    path = Path(root) / "intrinsics.json"
-    if path.is_file():
-        return Intrinsics.from_json(path, key=source)
-    return REAL275 if source == "Real" else CAMERA25
