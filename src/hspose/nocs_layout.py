@@ -1,4 +1,4 @@
-"""Where every file of a NOCS dataset root lives (nocs.md §1.1): names and checks, no I/O beyond ``stat``.
+"""Where every file of a NOCS dataset root lives (docs/design.md §10.1): names and checks, no I/O beyond ``stat``.
 
 The one place that names a file or folder of the layout: the readers (``data``), the tool that
 writes the preprocessed files (``prepare``) and the generator that writes a synthetic tree

@@ -306,7 +306,7 @@ def _report_sections(config, train_dir: Path, eval_dir: Path, before, overlays, 
         f"A narrow HS-Pose ({config.model}) trained for {config.train.steps} steps of batch "
         f"{config.train.batch_size} on {train_frames} synthetic frames, evaluated on {test_frames} held-out frames "
         "with the generator's imperfect detections. It demonstrates the pipeline; paper-level accuracy needs the "
-        "real data and the full schedule (README: Training on REAL275).")
+        "real data and the full schedule (README: 'Reproduce the paper').")
     return sections
 
 
