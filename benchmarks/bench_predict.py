@@ -44,9 +44,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from speed_common import count_flops, gemm_peak_gflops, load_average, machine_line  # noqa: E402
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
-from hspose.data.camera import REAL275  # noqa: E402
 from hspose.export import export_onnx  # noqa: E402
+from hspose.geometry.camera import REAL275  # noqa: E402
 from hspose.inference import PoseEstimator  # noqa: E402
+from hspose.process import configure_process  # noqa: E402
 
 
 def box_scene(height=480, width=640):
@@ -235,7 +236,7 @@ def main():
                         help="checkout of Lynne-Zheng-Linfang/HS-Pose at 8bfc2ff: its network on the same clouds")
     parser.add_argument("--limit-only", action="store_true", help="stop after the frame-against-limits table")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    configure_process(threads=args.threads)  # as `hspose predict` does: heap retention and the thread count
     torch.manual_seed(0)
     model = HSPose(HSPoseConfig.preset(args.preset)).eval()
     args.official = None

@@ -18,10 +18,10 @@ from hspose.categories import CATEGORY_NAMES
 from hspose.cli import main
 from hspose.config import load_config
 from hspose.data.datasets import EvalDataset
-from hspose.data.layout import MASK, frame_file
 from hspose.data.nocs import read_label, read_mask
-from hspose.data.preprocess import bbox_from_mask
 from hspose.engine.evaluate import evaluate_model
+from hspose.geometry.image_boxes import bbox_from_mask
+from hspose.nocs_layout import MASK, frame_file
 
 MEAN = 6
 CAMERA = CATEGORY_NAMES.index("camera")

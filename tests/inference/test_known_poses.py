@@ -21,8 +21,9 @@ from pose_oracle import KNOWN_OBJECTS, known_scene, oracle_model, rotation_error
 import hspose.checkpoint
 from hspose.categories import category_id
 from hspose.cli import main
-from hspose.data.camera import REAL275
-from hspose.data.preprocess import bbox_from_mask, frame_object_points
+from hspose.data.preprocess import frame_object_points
+from hspose.geometry.camera import REAL275
+from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.inference import PoseEstimator
 
 ROTATION_DEG, TRANSLATION_M, SIZE_RELATIVE = 0.5, 0.002, 0.01
