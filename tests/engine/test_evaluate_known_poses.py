@@ -5,14 +5,12 @@ spurious detection among them). The AP tables are computed by hand."""
 
 import json
 import pickle
-import types
 
 import numpy as np
 import pytest
-import torch
 from engine_helpers import tiny_overrides
+from ground_truth_oracle import GroundTruthOracle
 from known_poses import assert_pose_ap, expected_pose_ap, move, turn
-from torch import nn
 
 from hspose.categories import CATEGORY_NAMES
 from hspose.cli import main
@@ -25,54 +23,6 @@ from hspose.engine.evaluate import evaluate_model
 
 MEAN = 6
 CAMERA = CATEGORY_NAMES.index("camera")
-# A cloud counts as lying in a ground-truth box when this share of its points is inside the box
-# grown by 5 % (sensor noise and mask edges put a few points outside).
-INSIDE_SHARE, GROWTH = 0.8, 1.05
-
-
-class GroundTruthOracle(nn.Module):
-    """Answers each cloud with the (optionally perturbed) pose of the ground-truth object of its
-    category that holds most of its points, across every frame given; a cloud in no such box
-    (a spurious detection) gets a box at (5, 5, 10) m. That overlaps nothing, even by the legacy
-    NOCS IoU, which is positive for many disjoint boxes but 0 when a corner's coordinate range
-    misses the other's (every coordinate here is above 4.9 m, the scenes' below 2 m)."""
-
-    def __init__(self, frames, perturb=None):
-        super().__init__()
-        self.anchor = nn.Parameter(torch.zeros(1))  # evaluate_model reads the device from it
-        self.config = types.SimpleNamespace(pool_rate=4)
-        self.truth = []
-        for frame in frames:
-            scale = np.cbrt(np.linalg.det(frame.gt_RTs[:, :3, :3]))
-            for k, category in enumerate(frame.gt_class_ids - 1):
-                self.truth.append((int(category), frame.gt_RTs[k, :3, :3] / scale[k], frame.gt_RTs[k, :3, 3],
-                                   frame.gt_scales[k] * scale[k]))
-        self.perturb = perturb
-        self.answers = {"matched": 0, "spurious": 0}
-
-    def forward(self, points, category, generator=None, neighbors=None, **_):
-        rotations, translations, sizes = [], [], []
-        for cloud, c in zip(points.double().numpy(), category.tolist()):
-            shares = [(np.abs((cloud - t) @ r / (s / 2)) <= GROWTH).all(axis=1).mean() if k == c else 0.0
-                      for k, r, t, s in self.truth]
-            best = int(np.argmax(shares))
-            if shares[best] >= INSIDE_SHARE:
-                assert sorted(shares)[-2] < INSIDE_SHARE, "a cloud lies in two ground-truth boxes"
-                _, r, t, s = self.truth[best]
-                if self.perturb is not None:
-                    r, t, s = self.perturb(r, t, s, c)
-                self.answers["matched"] += 1
-            else:
-                r, t, s = np.eye(3), np.array([5.0, 5.0, 10.0]), np.full(3, 0.1)
-                self.answers["spurious"] += 1
-            rotations.append(r)
-            translations.append(t)
-            sizes.append(s)
-        as_tensor = lambda a: torch.as_tensor(np.array(a), dtype=torch.float32)  # noqa: E731
-        return types.SimpleNamespace(rotation=as_tensor(rotations), translation=as_tensor(translations),
-                                     size=as_tensor(sizes))
-
-
 @pytest.fixture(scope="module")
 def test_frames(synthetic_root):
     frames = [EvalDataset(synthetic_root, "real_test", use_gt_masks=True)[i] for i in range(3)]
