@@ -1,8 +1,11 @@
+import dataclasses
 from pathlib import Path
 
 import pytest
+import yaml
 
-from hspose.config import load_config, model_config
+from hspose import HSPoseConfig
+from hspose.config import config_to_dict, load_config, model_config
 
 CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
 
@@ -28,10 +31,53 @@ def test_bad_config_is_named(override, match):
         load_config(None, override)
 
 
+def _flat(mapping: dict, prefix: str = "") -> dict:
+    """{"train.steps": 5, "model.encoder_channels": [...]}: nested mappings flattened to dotted keys."""
+    out = {}
+    for key, value in mapping.items():
+        if isinstance(value, dict) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _same(loaded, written) -> bool:
+    if isinstance(written, (list, tuple)):
+        return isinstance(loaded, (list, tuple)) and list(loaded) == list(written)
+    if isinstance(written, bool) or isinstance(loaded, bool):
+        return loaded is written
+    return loaded == written and type(loaded) is (float if isinstance(loaded, float) else type(written))
+
+
+def test_the_shipped_configs_are_found():
+    assert {"synthetic_demo.yaml", "real275_D0.yaml", "camera25.yaml"} <= {p.name for p in CONFIGS}
+
+
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_every_shipped_config_loads(path):
+    """What the file says is what is loaded, every other key keeps its default, and the network
+    is the file's preset with the file's model fields on top."""
     config = load_config(path)
-    model_config(config)
+    written = _flat(yaml.safe_load(path.read_text()))
+    loaded = _flat(config_to_dict(config))
+    defaults = _flat(config_to_dict(load_config(None)))
+    assert written, path
+    for key, value in written.items():
+        assert key in loaded, f"{path.name}: {key} was not loaded"
+        assert _same(loaded[key], value), f"{path.name}: {key} = {value!r} loaded as {loaded[key]!r}"
+    for key, value in loaded.items():
+        if key not in written and not key.startswith("model."):
+            assert key in defaults and _same(value, defaults[key]), f"{path.name}: {key} = {value!r} is no default"
+    section = dict(yaml.safe_load(path.read_text()).get("model", {}))
+    preset = section.pop("preset", "D0")
+    network = model_config(config)
+    expected = HSPoseConfig.preset(preset)
+    for field in dataclasses.fields(HSPoseConfig):
+        want = section.get(field.name, getattr(expected, field.name))
+        got = getattr(network, field.name)
+        assert (list(got) if isinstance(got, tuple) else got) == (list(want) if isinstance(want, tuple) else want), (
+            f"{path.name}: model {field.name} = {got!r}, the file and preset {preset} give {want!r}")
 
 
 def test_missing_and_invalid_files(tmp_path):
