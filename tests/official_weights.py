@@ -67,8 +67,12 @@ def make_official_state_dict(config: str, seed: int) -> OrderedDict:
 
 
 def state_dict_checksum(state_dict) -> str:
+    """sha256 over each key's bytes, then its tensor's raw little-endian bytes, in key order (the
+    recipe of ``state_dict_checksums`` in ``official_keys.json``). The bytes come through numpy:
+    ``bytes(tensor.untyped_storage())`` gives the same bytes one Python int at a time, minutes
+    for a 10M-parameter state dict."""
     h = hashlib.sha256()
     for key, value in state_dict.items():
         h.update(key.encode())
-        h.update(bytes(value.detach().cpu().contiguous().clone().untyped_storage()))
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
