@@ -30,8 +30,8 @@ def test_median_errors_by_hand():
     # 180° error must not count → median of 10° and 180° = 95°.
     axis_x = np.stack([unit(np.cos(np.radians(10)), np.sin(np.radians(10)), 0), unit(0, -1, 0), unit(-1, 0, 0)])
     x_valid = np.array([True, True, False])
-    # translation: 1 cm, 3 cm, 2 cm off → median 2 cm.
-    translation = GT_T + np.array([[0.01, 0, 0], [0, 0.03, 0], [0, 0, -0.02]])
+    # translation: 1 cm, 4 cm, 2 cm off → median 2 cm (the mean would be 2.33).
+    translation = GT_T + np.array([[0.01, 0, 0], [0, 0.04, 0], [0, 0, -0.02]])
     errors = axis_errors_deg(axis_y, axis_x, translation, ROTATIONS, GT_T, x_valid)
     assert set(errors) == {"y_deg", "x_deg", "t_cm"}
     assert errors["y_deg"] == pytest.approx(30.0, abs=1e-9)
