@@ -1,13 +1,13 @@
 """The demo's pieces: the validation split, the learning-curve plot and table, the timed training hooks."""
 
 import json
-import time
 from types import SimpleNamespace
 
 import pytest
 from engine_helpers import tiny_overrides
 
 from hspose.config import load_config
+from hspose.engine import demo
 from hspose.engine.demo import (
     TimedHook,
     hold_out_scenes,
@@ -53,43 +53,61 @@ def test_learning_curve_plot_and_table(tmp_path):
     assert "| constant predictor (training mean axes) | 15.1 | 66.9 | — |" in table
 
 
-class _Counting:
-    """A hook that counts its moments and fails on demand."""
+class _Clock:
+    """A stand-in for ``time.perf_counter`` that moves only when a hook says so: no wall clock."""
 
-    def __init__(self, fail_after_step=False):
-        self.calls, self.fail_after_step = [], fail_after_step
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+class _Counting:
+    """A hook that counts its moments, spends a known time on the clock in each, and fails on demand."""
+
+    SPENDS = {"before_train": 1.0, "before_step": 2.0, "after_step": 4.0, "after_train": 8.0}
+
+    def __init__(self, clock, fail_after_step=False):
+        self.calls, self.clock, self.fail_after_step = [], clock, fail_after_step
 
     def before_train(self):
         self.calls.append("before_train")
+        self.clock.now += self.SPENDS["before_train"]
 
     def before_step(self):
         self.calls.append("before_step")
+        self.clock.now += self.SPENDS["before_step"]
 
     def after_step(self):
         self.calls.append(("after_step", self.trainer.step))
-        time.sleep(0.02)
+        self.clock.now += self.SPENDS["after_step"]
         if self.fail_after_step:
             raise RuntimeError("hook failed")
 
     def after_train(self):
         self.calls.append("after_train")
+        self.clock.now += self.SPENDS["after_train"]
 
 
-def test_timed_hook_forwards_every_moment_and_counts_its_time():
+def test_timed_hook_forwards_every_moment_and_counts_its_time(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(demo, "time", SimpleNamespace(perf_counter=clock))
     seconds = {}
-    inner = _Counting()
+    inner = _Counting(clock)
     timed = TimedHook(inner, seconds)
     timed.trainer = SimpleNamespace(step=7)  # what register_hooks does
     assert inner.trainer.step == 7 and timed.trainer is inner.trainer
     for moment in ("before_train", "before_step", "after_step", "after_train"):
         getattr(timed, moment)()
     assert inner.calls == ["before_train", "before_step", ("after_step", 7), "after_train"]
-    assert list(seconds) == ["_Counting"] and 0.02 <= seconds["_Counting"] < 1.0
-    failing = TimedHook(_Counting(fail_after_step=True), seconds)
+    assert seconds == {"_Counting": 15.0}  # 1 + 2 + 4 + 8 s on the clock, exactly
+    clock.now += 1000.0  # time outside the hook's moments is not the hook's
+    failing = TimedHook(_Counting(clock, fail_after_step=True), seconds)
     failing.trainer = SimpleNamespace(step=1)
     with pytest.raises(RuntimeError, match="hook failed"):
         failing.after_step()
-    assert seconds["_Counting"] >= 0.04  # the failed call's time is counted too
+    assert seconds == {"_Counting": 19.0}  # the failed call's 4 s are counted too
 
 
 def test_training_time_parts_add_up_to_the_stage():
