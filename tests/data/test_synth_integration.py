@@ -9,10 +9,8 @@ from hspose.data.nocs import read_label, read_list
 
 
 def _generate_dataset():
-    try:
-        from hspose.synth import generate_dataset
-    except ImportError:
-        pytest.skip("hspose.synth.generate_dataset is not available")
+    from hspose.synth import generate_dataset  # part of hspose: a failing import is a failure
+
     return generate_dataset
 
 

@@ -177,11 +177,9 @@ def test_maskrcnn_maps_coco_to_nocs_and_thresholds_scores():
 def test_torchvision_maskrcnn_builds_and_runs_without_download():
     import torchvision_cpu_shim
 
-    try:
-        torchvision_cpu_shim.install()  # the PyPI wheel's compiled ops do not load on torch+cpu
-        require("torchvision", "detect", "the maskrcnn-coco detector")
-    except (MissingExtra, ImportError) as error:
-        pytest.skip(str(error))
+    # torchvision is a dev dependency: a missing or broken one fails here rather than skipping.
+    torchvision_cpu_shim.install()  # the PyPI wheel's compiled ops do not load on torch+cpu
+    require("torchvision", "detect", "the maskrcnn-coco detector")
     torch.manual_seed(0)
     detector = MaskRCNNDetector(weights=None, score_threshold=0.0)
     model = detector.model
