@@ -15,7 +15,7 @@ TORCH_INDEX_ARGS := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(if $(TORCH
 export OMP_WAIT_POLICY ?= PASSIVE
 DEMO_DIR ?= runs/demo
 
-.PHONY: setup test lint demo bench clean
+.PHONY: setup test test-fast lint demo bench clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,11 @@ lint: setup
 
 test: setup lint
 	$(PY) -m pytest -q -p no:cacheprovider
+
+# Everything but the tests marked slow (training runs, subprocesses, ONNX tracing, full-width
+# official networks); `make test` runs those too.
+test-fast: setup lint
+	$(PY) -m pytest -q -p no:cacheprovider -m "not slow"
 
 demo: setup
 	$(VENV)/bin/hspose demo --out $(DEMO_DIR)

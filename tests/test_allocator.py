@@ -15,6 +15,8 @@ if sys.argv[1] == "retain":
     from hspose.allocator import retain_freed_memory
     assert retain_freed_memory()
 from hspose import HSPose, HSPoseConfig
+
+pytestmark = pytest.mark.slow  # two subprocesses of full-width D0 forwards
 torch.manual_seed(0)
 model = HSPose(HSPoseConfig.preset("D0")).eval()
 points, category = torch.randn(8, 1028, 3) * 0.05, torch.arange(8) % 6

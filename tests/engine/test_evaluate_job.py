@@ -17,6 +17,8 @@ from hspose.engine.evaluate import evaluate_model
 from hspose.engine.train import train
 from hspose.inference import default_keep_sets
 
+pytestmark = pytest.mark.slow  # a training run and a dozen evaluations of the test split
+
 
 @pytest.fixture(scope="module")
 def trained(synthetic_root, tmp_path_factory):

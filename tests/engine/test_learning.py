@@ -14,6 +14,7 @@ for the tiny set. The measured values and their thresholds are printed (``pytest
 
 import json
 
+import pytest
 import torch
 from engine_helpers import tiny_overrides
 
@@ -21,6 +22,8 @@ from hspose.config import load_config
 from hspose.engine.hooks import axis_errors_deg
 from hspose.engine.train import Trainer, collate, train
 from hspose.losses._common import rotational_y
+
+pytestmark = pytest.mark.slow  # each trains a network for tens of seconds
 
 SHORT_BUDGET = {"optim.betas": "[0.95, 0.99]", "optim.gradient_centralization": "false", "model.head_dropout": 0.0,
                 "model.encoder_channels": "[16, 16, 32, 32, 64]", "model.head_hidden": "[64, 32, 32]",
