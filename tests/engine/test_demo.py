@@ -134,6 +134,7 @@ def test_timed_default_hooks_train_as_usual(synthetic_root, tmp_path):
     assert seconds["LearningCurve"] > 0 and seconds["PeriodicCheckpointer"] > 0
 
 
+@pytest.mark.slow  # synth, prepare, train and the held-out scoring at tiny settings
 def test_validate_scores_the_held_out_scenes_and_never_the_test_frames(tmp_path, monkeypatch):
     def no_test_frames(*args, **kwargs):
         raise AssertionError("--validate must not score the test frames")
@@ -154,3 +155,51 @@ def test_validate_scores_the_held_out_scenes_and_never_the_test_frames(tmp_path,
     assert len(rows) == 2  # every held-out object, and the curve's last record
     assert "| constant predictor (training mean axes) |" in text and "Training, by part:" in text
     assert (tmp_path / "demo" / "eval" / "learning_curve.png").is_file()
+
+
+@pytest.mark.slow  # synth, prepare, train, two evaluations: the whole demo at tiny settings
+def test_the_default_demo_path_writes_every_section_the_readme_shows(tmp_path, capsys, monkeypatch):
+    """``make demo``'s path (synth, prepare, train, evaluate, report) at tiny settings: the report
+    and the printed summary hold what the README says the demo shows."""
+    calls = []
+    plot = demo.plot_training_curve
+
+    def spy(metrics_path, out_path):
+        calls.append(metrics_path)
+        return plot(metrics_path, out_path)
+
+    monkeypatch.setattr(demo, "plot_training_curve", spy)
+    tiny = {"model.encoder_channels": "[8, 8, 16, 16, 16]", "model.head_hidden": "[16, 8, 8]", "data.num_points": 128,
+            "data.workers": 0, "train.steps": 2, "train.batch_size": 2, "train.threads": 1, "train.log_every": 1,
+            "train.tensorboard": "false", "train.precise_bn_batches": 1, "eval.curve_every": 1, "eval.curve_samples": 3}
+    out = tmp_path / "demo"
+    report = run_demo(out, train_frames=10, test_frames=2, workers=1, frames_per_scene=2,
+                      overrides=[f"{k}={v}" for k, v in tiny.items()])
+    assert report == out / "eval" / "report.md"
+    assert calls == [out / "train" / "metrics.jsonl"]
+    text = report.read_text()
+    for heading in ("## Results", "### Pose AP with box-IoU matching", "## Speed", "## AP curves",
+                    "## Learning curve (3 fixed objects of the held-out test frames, ground-truth masks)",
+                    "## Training loss", "## Before training (step 0), same frames and seed",
+                    "## Wall time of this run", "## What this is"):
+        assert heading in text, heading
+    # the metric table: IoU25/50/75 by the legacy and the box IoU, then 5°2cm … 10cm
+    header = next(line for line in text.splitlines() if line.startswith("| category |"))
+    for column in ("IoU25 IoU (NOCS)", "IoU50 IoU (NOCS)", "IoU75 IoU (NOCS)", "IoU25 IoU (box)", "IoU75 IoU (box)",
+                   "5°2cm", "5°5cm", "10°2cm", "10°5cm", "10°10cm", "5°", "10°", "2cm", "5cm", "10cm"):
+        assert f" {column} |" in header, column
+    assert all(f"| {row} |" in text for row in ("mean", "bottle", "bowl", "camera", "can", "laptop", "mug"))
+    # the learning curve beside the constant predictor, and the wall time of each stage
+    assert "| network, step 2 |" in text and "| constant predictor (training mean axes) |" in text
+    for stage in ("- synth:", "- prepare:", "- train:", "- evaluate:", "- evaluate untrained:"):
+        assert stage in text, stage
+    assert "Training, by part:" in text
+    for name in ("training_loss.png", "learning_curve.png", "nocs_ap_vs_rotation.png", "metrics.json"):
+        assert (out / "eval" / name).stat().st_size > 0, name
+    assert (out / "eval" / "training_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(list((out / "eval" / "results").glob("results_test_*.pkl"))) == 2
+    printed = capsys.readouterr().out
+    assert "IoU25 IoU (NOCS)" in printed and "IoU25 IoU (box)" in printed and "10cm" in printed
+    assert "wall time: synth" in printed and "held-out median errors" in printed
+    for path in ("report:", "checkpoint:", "results:"):
+        assert path in printed, path
