@@ -1,17 +1,17 @@
 """Bit-reproducible training at the default thread and loader-worker counts (2 threads, 2 workers)."""
 
 import os
-import signal
 import subprocess
-import sys
-import time
 
+import pytest
 import torch
-from engine_helpers import tiny_overrides
+from engine_helpers import kill_run, paused_train_cmd, tiny_overrides, wait_for
 
 from hspose.checkpoint import load_checkpoint
 from hspose.config import load_config
 from hspose.engine.train import latest_checkpoint, train
+
+pytestmark = pytest.mark.slow  # several training runs at the default thread and worker counts
 
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
 STEPS = 6
@@ -57,16 +57,15 @@ def test_sigkill_at_every_checkpoint_then_resume_equals_uninterrupted(synthetic_
     args = sum((["--set", o] for o in _overrides(synthetic_root, out)), [])
     for kill_after in (2, 4):  # every checkpoint before the last
         resume = ["--resume"] if kill_after > 2 else []
-        proc = subprocess.Popen([sys.executable, "-m", "hspose.cli", "train", str(empty), *args, *resume], env=ENV,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        target = out / "checkpoints" / f"step_{kill_after:07d}.pt"
-        deadline = time.time() + 240
-        while time.time() < deadline and not target.exists() and proc.poll() is None:
-            time.sleep(0.02)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        held = tmp_path / f"held_{kill_after}"
+        proc = subprocess.Popen(paused_train_cmd(kill_after, held, "train", str(empty), *args, *resume), env=ENV,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        try:  # the run is held right after this checkpoint until killed: no race with its next steps
+            wait_for(held.exists, proc, f"its checkpoint of step {kill_after}")
+        finally:
+            kill_run(proc)
         last = latest_checkpoint(out)
-        assert last is not None and int(last.stem.split("_")[1]) < STEPS, "the run finished before the kill"
+        assert last is not None and int(last.stem.split("_")[1]) == kill_after
     train(load_config(None, _overrides(synthetic_root, out)), resume=True)
     final = f"checkpoints/step_{STEPS:07d}.pt"
     assert_identical(tmp_path / "straight" / final, out / final)

@@ -3,12 +3,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from engine_helpers import tiny_overrides
+from engine_helpers import kill_run, paused_train_cmd, tiny_overrides, wait_for
 
 from hspose.checkpoint import load_checkpoint
 from hspose.config import load_config
@@ -27,6 +26,7 @@ def assert_same_state(a, b):
         assert torch.equal(a[key], b[key]), key
 
 
+@pytest.mark.slow  # two training runs, one in a killed subprocess
 def test_resume_after_sigkill_is_bit_exact(synthetic_root, tmp_path):
     steps = 8
     reference = train(load_config(None, tiny_overrides(synthetic_root, tmp_path / "straight", steps)))
@@ -37,15 +37,15 @@ def test_resume_after_sigkill_is_bit_exact(synthetic_root, tmp_path):
     empty = tmp_path / "empty.yaml"
     empty.write_text("{}\n")
     args = sum((["--set", o] for o in tiny_overrides(synthetic_root, out, steps, **{"train.checkpoint_every": 3})), [])
-    proc = subprocess.Popen(hspose_cmd("train", str(empty), *args), env=ENV, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    deadline = time.time() + 240
-    while time.time() < deadline and not (out / "checkpoints" / "step_0000003.pt").exists():
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    held = tmp_path / "held"
+    proc = subprocess.Popen(paused_train_cmd(3, held, "train", str(empty), *args), env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        wait_for(held.exists, proc, "its checkpoint of step 3")  # the run is held there until killed
+    finally:
+        kill_run(proc)
     killed_at = latest_checkpoint(out)
-    assert killed_at is not None and int(killed_at.stem.split("_")[1]) < steps, "the run finished before the kill"
+    assert killed_at is not None and int(killed_at.stem.split("_")[1]) == 3
 
     resumed = train(load_config(None, tiny_overrides(synthetic_root, out, steps, **{"train.checkpoint_every": 3})),
                     resume=True)
@@ -58,6 +58,7 @@ def test_resume_after_sigkill_is_bit_exact(synthetic_root, tmp_path):
     assert slow_a and all(torch.equal(x, y) for x, y in zip(slow_a, slow_b))
 
 
+@pytest.mark.slow  # a training subprocess
 def test_sigterm_saves_a_checkpoint_and_exits(synthetic_root, tmp_path):
     empty = tmp_path / "empty.yaml"
     empty.write_text("{}\n")
@@ -66,13 +67,16 @@ def test_sigterm_saves_a_checkpoint_and_exits(synthetic_root, tmp_path):
     args = sum((["--set", o] for o in overrides), [])
     proc = subprocess.Popen(hspose_cmd("train", str(empty), *args), env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline and not (out / "metrics.jsonl").exists():
-        time.sleep(0.05)
-    while time.time() < deadline and (out / "metrics.jsonl").stat().st_size == 0:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=120)
+    metrics = out / "metrics.jsonl"
+    try:
+        # the first logged step: training is under way (and its signal handler installed)
+        wait_for(lambda: metrics.is_file() and metrics.stat().st_size > 0, proc, "its first logged step")
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     assert proc.returncode == 130, stderr[-2000:]
     last = latest_checkpoint(out)
     assert last is not None and 0 < load_checkpoint(last)["step"] < 10_000
@@ -145,6 +149,7 @@ def test_smoke_training_reduces_loss_and_pose_error(synthetic_root, tmp_path):
     assert trained < 0.8 * untrained, (untrained, trained)
 
 
+@pytest.mark.slow  # DDP: two torchrun processes
 def test_torchrun_two_processes_match_single_process(synthetic_root, tmp_path):
     """One DDP step on 2 gloo ranks equals the single-process step over both ranks' samples."""
     from hspose.data.datasets import MixedSourceSampler
