@@ -7,6 +7,8 @@ import pytest
 
 import hspose.allocator as allocator
 
+pytestmark = pytest.mark.slow  # two subprocesses of full-width D0 forwards
+
 # Three D0 forwards at batch 8: the heads' (8·1028, 1024) activations (34 MB) are above glibc's
 # largest dynamic mmap threshold (32 MiB), so by default every forward maps them afresh.
 PROBE = """
@@ -15,8 +17,6 @@ if sys.argv[1] == "retain":
     from hspose.allocator import retain_freed_memory
     assert retain_freed_memory()
 from hspose import HSPose, HSPoseConfig
-
-pytestmark = pytest.mark.slow  # two subprocesses of full-width D0 forwards
 torch.manual_seed(0)
 model = HSPose(HSPoseConfig.preset("D0")).eval()
 points, category = torch.randn(8, 1028, 3) * 0.05, torch.arange(8) % 6

@@ -12,6 +12,8 @@ from hspose.data.preprocess import frame_object_points
 from hspose.export import ExportMismatch, compare_onnx, export_onnx, random_clouds, tiled_quantised_clouds
 from hspose.inference import PoseEstimator
 
+pytestmark = pytest.mark.slow  # every test traces an ONNX graph (a minute or more each on 2 cores) or uses one
+
 CATEGORIES = [o[0] for o in OBJECTS]
 
 
