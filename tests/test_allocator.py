@@ -7,6 +7,8 @@ import pytest
 
 import hspose.allocator as allocator
 
+pytestmark = pytest.mark.slow  # two subprocesses of full-width D0 forwards
+
 # Three D0 forwards at batch 8: the heads' (8·1028, 1024) activations (34 MB) are above glibc's
 # largest dynamic mmap threshold (32 MiB), so by default every forward maps them afresh.
 PROBE = """
