@@ -15,8 +15,9 @@ re-implementation of the official cost structure, and every row says "re-impleme
 
 For each preset and batch: the two are first compared on the benchmark's own clouds, pooling the
 same points (the official keep-sets, recorded, given to hspose): max |ΔR|, |Δt|, |Δs| with each
-side's own neighbour search (float32 near-ties may order differently), and with the official
-layers taking hspose's neighbour sets (the rest of the computation; must agree to 1e-3). Then each
+side's own neighbour search (float32 near-ties may order differently, and one flipped neighbour
+moves every later layer), and with hspose taking the official neighbour sets, recorded (the rest of
+the computation; must agree to 1e-3). Then each
 implementation is timed in its own process under each allocator setting (glibc's defaults, and
 the heap retention of ``hspose.allocator``), interleaved, median of the rounds; the GEMM peak (a
 4096² float32 ``torch.mm``) is measured between rounds and printed beside the row. Peak memory of
@@ -130,30 +131,21 @@ class Pair:
                 r, t, s = self.baseline(points, category)
                 ours = self.model(points, category, generator=torch.Generator().manual_seed(0))
             return {"own": max(_max_diff(ours, r, t, s).values())}
-        from official_code import record_keep_sets, shared_neighbour_search
+        from official_code import record_keep_sets, record_neighbour_sets
 
         out = {}
-        for mode in ("own", "shared"):
-            with torch.no_grad(), record_keep_sets() as keeps:
-                search = shared_neighbour_search() if mode == "shared" else _nothing()
-                with search:
-                    r, t, s = self.baseline(points, category)
-                n1 = points.shape[1] // 4
-                injected = {"pool1_keep": keeps[0][:n1], "pool2_keep": keeps[1][: n1 // 4]}
+        n1 = points.shape[1] // 4
+        with torch.no_grad(), record_keep_sets() as keeps, record_neighbour_sets() as official_sets:
+            r, t, s = self.baseline(points, category)
+        kept = {"pool1_keep": keeps[0][:n1], "pool2_keep": keeps[1][: n1 // 4]}
+        # own: each side searches its own neighbours; shared: hspose takes the official sets.
+        for mode, injected in (("own", kept), ("shared", {**official_sets, **kept})):
             with torch.no_grad():
                 ours = self.model(points, category, neighbors=injected)
             diff = _max_diff(ours, r, t, s)
             out[mode] = max(diff.values())
             out.update({f"{mode}_{k}": v for k, v in diff.items()})
         return out
-
-
-class _nothing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 def _max_diff(ours, rotation, translation, size) -> dict[str, float]:

@@ -22,7 +22,7 @@ Before timing, both steps run once from the same state with augmentation and dro
 same pooled points (the official keep-sets, recorded, given to hspose): Δloss and Δgrad are the
 relative differences of the total loss and of the gradient (norm of the difference over the norm),
 with each side's own neighbour search (float32 near-ties may order differently, and a flipped
-neighbour moves every later layer) and with the official layers taking hspose's neighbour sets
+neighbour moves every later layer) and with hspose taking the official neighbour sets, recorded
 (the rest of the computation). Timings are the median of interleaved rounds, each implementation
 in its own process under each allocator setting (glibc's defaults, and the heap retention of
 ``hspose.allocator``), with the GEMM peak (4096² float32 ``torch.mm``) measured between rounds.
@@ -186,7 +186,7 @@ class Pair:
             self.model.load_state_dict(state)
             return {"own_loss": _rel(*(r[0] for r in results.values())),
                     "own_grad": _grad_rel(results["official"][1], results["hspose"][1])}
-        from official_code import record_keep_sets, shared_neighbour_search
+        from official_code import record_keep_sets, record_neighbour_sets
 
         official_state = {k: v.clone() for k, v in self.official.network.state_dict().items()}
         ours_state = {k: v.clone() for k, v in self.model.state_dict().items()}
@@ -199,12 +199,13 @@ class Pair:
                     self.model.load_state_dict(ours_state)
                     self.official.network.zero_grad(set_to_none=True)
                     self.model.zero_grad(set_to_none=True)
-                    with record_keep_sets() as keeps:
-                        with shared_neighbour_search() if mode == "shared" else contextlib.nullcontext():
-                            official_loss = self._baseline_loss()
+                    with record_keep_sets() as keeps, record_neighbour_sets() as official_sets:
+                        official_loss = self._baseline_loss()
                     official_loss.backward()
                     n1 = self.sample.points.shape[1] // 4
                     injected = {"pool1_keep": keeps[0][:n1], "pool2_keep": keeps[1][: n1 // 4]}
+                    if mode == "shared":  # hspose takes the official neighbour sets, recorded
+                        injected.update(official_sets)
                     loss = self._hspose_loss(augment=False, neighbors=injected)
                     loss.backward()
                     theirs = self._official_gradient()

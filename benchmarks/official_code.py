@@ -45,7 +45,7 @@ import torch
 
 __all__ = ["OFFICIAL_REPOSITORY", "OFFICIAL_COMMIT", "REQUIRED_FILES", "OfficialHSPose", "load_official",
            "check_checkout", "official_fingerprint", "record_keep_sets", "synthetic_official_weights",
-           "symmetry_flags", "official_training_batch", "WEIGHTS_SEED", "shared_neighbour_search"]
+           "symmetry_flags", "official_training_batch", "WEIGHTS_SEED", "record_neighbour_sets"]
 
 OFFICIAL_REPOSITORY = "Lynne-Zheng-Linfang/HS-Pose"
 OFFICIAL_COMMIT = "8bfc2ff"
@@ -186,26 +186,44 @@ def record_keep_sets():
         torch.randperm = original
 
 
+# The official FaceRecon's kNN searches in call order, by hspose's injection tags: per HS-layer its
+# receptive field (RF-P for conv_0, RF-F after) then its ORL neighbours; each Pool_layer's search.
+_SEARCH_TAGS = ("conv0_rfp", "conv0_orl", "conv1_rff", "conv1_orl", "pool1", "conv2_rff", "conv2_orl",
+                "conv3_rff", "conv3_orl", "pool2", "conv4_rff", "conv4_orl")
+
+
 @contextlib.contextmanager
-def shared_neighbour_search():
-    """Within the block the official layers take their neighbours from hspose's search.
+def record_neighbour_sets():
+    """Record every neighbour set the official network computes within the block (one forward).
 
-    The official code ranks kNN distances in float32 (``torch.topk`` over ``-2·x·yᵀ + |x|² + |y|²``),
-    so near-tied feature-space neighbours can come out in another order than hspose's ranking gives,
-    and one flipped neighbour moves the per-point outputs of every later layer. Comparing the two
-    with the same neighbour sets isolates the rest of the computation; comparing them without
-    (outside this block) shows what the tie-breaks alone change. Timed calls never run inside.
+    Yields a dict that, once the block has closed, maps hspose's injection tags (``conv{i}_rfp``,
+    ``conv{i}_rff``, ``conv{i}_orl``, ``pool1``, ``pool2``, ``upsample_nn1``, ``upsample_nn2``) to
+    the official indices, for ``HSPose.forward(neighbors=...)``: hspose then uses exactly the
+    official neighbour sets, and what is left to compare is the rest of the computation. Empty if
+    the block did not run exactly one official forward. Timed calls never run inside.
     """
-    from hspose.ops.knn import knn_indices, nearest_index
-
     gcn3d = sys.modules["network.fs_net_repo.gcn3d"]
     originals = gcn3d.get_neighbor_index, gcn3d.get_nearest_index
-    gcn3d.get_neighbor_index = lambda vertices, neighbor_num: knn_indices(vertices, neighbor_num)
-    gcn3d.get_nearest_index = lambda target, source: nearest_index(target, source).unsqueeze(-1)
+    searches: list[torch.Tensor] = []
+    nearest: list[torch.Tensor] = []
+
+    def neighbours(vertices, neighbor_num):
+        searches.append(originals[0](vertices, neighbor_num))
+        return searches[-1]
+
+    def nearest_index(target, source):
+        nearest.append(originals[1](target, source))
+        return nearest[-1]
+
+    recorded: dict[str, torch.Tensor] = {}
+    gcn3d.get_neighbor_index, gcn3d.get_nearest_index = neighbours, nearest_index
     try:
-        yield
+        yield recorded
     finally:
         gcn3d.get_neighbor_index, gcn3d.get_nearest_index = originals
+        if len(searches) == len(_SEARCH_TAGS) and len(nearest) == 2:
+            recorded.update(zip(_SEARCH_TAGS, searches))
+            recorded["upsample_nn1"], recorded["upsample_nn2"] = (n.squeeze(-1) for n in nearest)
 
 
 class OfficialHSPose:
