@@ -25,7 +25,8 @@ with each side's own neighbour search (float32 near-ties may order differently, 
 neighbour moves every later layer) and with hspose taking the official neighbour sets, recorded
 (the rest of the computation). Timings are the median of interleaved rounds, each implementation
 in its own process under each allocator setting (glibc's defaults, and the heap retention of
-``hspose.allocator``), with the GEMM peak (4096² float32 ``torch.mm``) measured between rounds.
+``hspose.allocator``; one setting's processes at a time, interleaved among themselves), with the
+GEMM peak (4096² float32 ``torch.mm``) measured between rounds (the lower of the settings' medians).
 Peak memory is that of one step in a fresh process (the resident high-water mark above the memory
 before the step; on a GPU ``max_memory_allocated``). GFLOP/s counts the matrix products of each
 step (``torch.utils.flop_counter``). ``--loader-data`` also times the DataLoader (2 workers).
@@ -324,9 +325,15 @@ def main(argv=None):
         variants = {f"{impl}/{a}": [*common, "--impl", impl, "--allocator", a]
                     for a in args.allocators for impl in impls}
         del pair  # the parent's copies of both models are not needed while the workers run
-        times = interleaved_worker_medians({name: Worker(__file__, v) for name, v in variants.items()}, args.rounds,
-                                           between_rounds=lambda: gemm_peak_gflops(device))
-        peak = times.pop("between_rounds")
+        # One allocator setting at a time: an official worker holds several GB at batch 16, and
+        # every live worker keeps its heap, so all of them at once can exhaust the machine's memory.
+        times, peaks = {}, []
+        for a in args.allocators:
+            group = {name: Worker(__file__, v) for name, v in variants.items() if name.endswith(f"/{a}")}
+            times.update(interleaved_worker_medians(group, args.rounds,
+                                                    between_rounds=lambda: gemm_peak_gflops(device)))
+            peaks.append(times.pop("between_rounds"))
+        peak = min(peaks)
         mem = {}
         if not args.no_memory:
             mem = {name: probe_peak_mb(__file__, v) for name, v in variants.items()
