@@ -22,10 +22,11 @@ Before timing, both steps run once from the same state with augmentation and dro
 same pooled points (the official keep-sets, recorded, given to hspose): Δloss and Δgrad are the
 relative differences of the total loss and of the gradient (norm of the difference over the norm),
 with each side's own neighbour search (float32 near-ties may order differently, and a flipped
-neighbour moves every later layer) and with the official layers taking hspose's neighbour sets
+neighbour moves every later layer) and with hspose taking the official neighbour sets, recorded
 (the rest of the computation). Timings are the median of interleaved rounds, each implementation
 in its own process under each allocator setting (glibc's defaults, and the heap retention of
-``hspose.allocator``), with the GEMM peak (4096² float32 ``torch.mm``) measured between rounds.
+``hspose.allocator``; one setting's processes at a time, interleaved among themselves), with the
+GEMM peak (4096² float32 ``torch.mm``) measured between rounds (the lower of the settings' medians).
 Peak memory is that of one step in a fresh process (the resident high-water mark above the memory
 before the step; on a GPU ``max_memory_allocated``). GFLOP/s counts the matrix products of each
 step (``torch.utils.flop_counter``). ``--loader-data`` also times the DataLoader (2 workers).
@@ -186,7 +187,7 @@ class Pair:
             self.model.load_state_dict(state)
             return {"own_loss": _rel(*(r[0] for r in results.values())),
                     "own_grad": _grad_rel(results["official"][1], results["hspose"][1])}
-        from official_code import record_keep_sets, shared_neighbour_search
+        from official_code import record_keep_sets, record_neighbour_sets
 
         official_state = {k: v.clone() for k, v in self.official.network.state_dict().items()}
         ours_state = {k: v.clone() for k, v in self.model.state_dict().items()}
@@ -199,12 +200,13 @@ class Pair:
                     self.model.load_state_dict(ours_state)
                     self.official.network.zero_grad(set_to_none=True)
                     self.model.zero_grad(set_to_none=True)
-                    with record_keep_sets() as keeps:
-                        with shared_neighbour_search() if mode == "shared" else contextlib.nullcontext():
-                            official_loss = self._baseline_loss()
+                    with record_keep_sets() as keeps, record_neighbour_sets() as official_sets:
+                        official_loss = self._baseline_loss()
                     official_loss.backward()
                     n1 = self.sample.points.shape[1] // 4
                     injected = {"pool1_keep": keeps[0][:n1], "pool2_keep": keeps[1][: n1 // 4]}
+                    if mode == "shared":  # hspose takes the official neighbour sets, recorded
+                        injected.update(official_sets)
                     loss = self._hspose_loss(augment=False, neighbors=injected)
                     loss.backward()
                     theirs = self._official_gradient()
@@ -323,9 +325,15 @@ def main(argv=None):
         variants = {f"{impl}/{a}": [*common, "--impl", impl, "--allocator", a]
                     for a in args.allocators for impl in impls}
         del pair  # the parent's copies of both models are not needed while the workers run
-        times = interleaved_worker_medians({name: Worker(__file__, v) for name, v in variants.items()}, args.rounds,
-                                           between_rounds=lambda: gemm_peak_gflops(device))
-        peak = times.pop("between_rounds")
+        # One allocator setting at a time: an official worker holds several GB at batch 16, and
+        # every live worker keeps its heap, so all of them at once can exhaust the machine's memory.
+        times, peaks = {}, []
+        for a in args.allocators:
+            group = {name: Worker(__file__, v) for name, v in variants.items() if name.endswith(f"/{a}")}
+            times.update(interleaved_worker_medians(group, args.rounds,
+                                                    between_rounds=lambda: gemm_peak_gflops(device)))
+            peaks.append(times.pop("between_rounds"))
+        peak = min(peaks)
         mem = {}
         if not args.no_memory:
             mem = {name: probe_peak_mb(__file__, v) for name, v in variants.items()
