@@ -27,6 +27,7 @@ rewrites a file the user trusts into the plain form.
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import os
 import pickle
@@ -62,7 +63,11 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     data = to_plain({"format": FORMAT, "version": VERSION, **payload})
     data["checksum"] = tensor_checksum(data)
-    atomic_write(path, lambda handle: torch.save(data, handle))
+    # Serialised in memory first: a full disk then fails in one plain write naming the path (torch's
+    # zip writer reports it as a RuntimeError about stream positions), and the temporary is removed.
+    buffer = io.BytesIO()
+    torch.save(data, buffer)
+    atomic_write(path, lambda handle: handle.write(buffer.getbuffer()))
     return path
 
 

@@ -260,4 +260,7 @@ def model_config(config: ExperimentConfig) -> HSPoseConfig:
 
 
 def save_config(config: ExperimentConfig, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    """The config as YAML, written atomically."""
+    from hspose.fileio import atomic_write_text
+
+    atomic_write_text(path, yaml.safe_dump(config_to_dict(config), sort_keys=False))

@@ -12,6 +12,7 @@ with a progress bar" (``prepare``'s models and frames, ``synth``'s frames).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 __all__ = [
+    "named_os_errors",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -55,6 +57,18 @@ def file_mode() -> int:
     return _MODE
 
 
+@contextlib.contextmanager
+def named_os_errors(path: str | os.PathLike):
+    """Re-raise an OSError of the block that names no file (a failed ``write``/``flush`` of an
+    open file, a full disk) as one naming ``path``."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is not None:
+            raise
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from error
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsync: bool = True) -> Path:
     """Call ``write(file)`` on a temporary file, then rename it to ``path``.
 
@@ -72,9 +86,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsy
                 handle.flush()
                 os.fsync(handle.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(error, OSError) and error.filename is None:
+            # a failed write(2) names no file: name the destination, so the error reads "PATH: reason"
+            raise OSError(error.errno, error.strerror or str(error), str(path)) from error
         raise
     return path
 

@@ -15,11 +15,18 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
+    import logging
+
     from hspose.config import load_config
+    from hspose.engine.faults import TrainingFault
     from hspose.engine.train import train
 
     config = load_config(args.config, args.overrides)
-    result = train(config, resume=args.resume, force=args.force)
+    try:
+        result = train(config, resume=args.resume, force=args.force)
+    except TrainingFault as fault:  # a killed worker: one line saying which and how to resume
+        logging.getLogger("hspose").error("%s", fault)
+        return 1
     state = "interrupted" if result["interrupted"] else "finished"
     print(f"{state} at step {result['step']} ({result['skipped_steps']} non-finite steps skipped); "
           f"checkpoints in {config.train.out_dir}/checkpoints")

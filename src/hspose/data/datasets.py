@@ -232,9 +232,18 @@ class MixedDataset(Dataset):
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
+    def _locate(self, item: int) -> tuple[int, int]:
+        source = int(np.searchsorted(self.offsets, item, side="right") - 1)
+        return source, item - int(self.offsets[source])
+
+    def item_name(self, item: int) -> str:
+        """The frame and instance of global item ``item`` (e.g. ``Real/train/scene_1/0001 instance 2``)."""
+        source, local = self._locate(int(item) % len(self))
+        return self.datasets[source].item_name(local)
+
     def __getitem__(self, index: int) -> PoseSample:
         index = int(index)
         item, draw = index % len(self), index // len(self)
-        source = int(np.searchsorted(self.offsets, item, side="right") - 1)
-        return self.datasets[source].sample(item - int(self.offsets[source]), draw)
+        source, local = self._locate(item)
+        return self.datasets[source].sample(local, draw)
 

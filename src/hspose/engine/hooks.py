@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hspose.fileio import named_os_errors
 from hspose.structures import collate
 
 __all__ = ["HookBase", "ProgressBar", "MetricsLogger", "TensorBoardWriter", "PeriodicValidation", "LearningCurve",
@@ -45,6 +46,17 @@ class HookBase:
 
     def after_train(self) -> None:
         pass
+
+
+def _drop_partial_last_line(path) -> None:
+    """Cut a line that a full disk or a kill left unfinished, so appended records stay one per line."""
+    if not path.is_file() or path.stat().st_size == 0:
+        return
+    with open(path, "rb+") as handle:
+        data = handle.read()
+        if not data.endswith(b"\n"):
+            handle.truncate(data.rfind(b"\n") + 1)
+            log.warning("%s: dropped an unfinished last line", path)
 
 
 def _due(step: int, every: int, last: int) -> bool:
@@ -80,12 +92,14 @@ class TensorBoardWriter(HookBase):
         except ImportError:
             log.warning("tensorboard is not installed; install hspose[tb] for TensorBoard logs")
             return
-        self.trainer.writer = SummaryWriter(str(self.trainer.out_dir / "tensorboard"))
+        with named_os_errors(self.trainer.out_dir / "tensorboard"):
+            self.trainer.writer = SummaryWriter(str(self.trainer.out_dir / "tensorboard"))
 
     def after_train(self) -> None:
         if self.trainer.writer is not None:
-            self.trainer.writer.close()
-            self.trainer.writer = None
+            writer, self.trainer.writer = self.trainer.writer, None
+            with named_os_errors(self.trainer.out_dir / "tensorboard"):
+                writer.close()
 
 
 class MetricsLogger(HookBase):
@@ -96,7 +110,10 @@ class MetricsLogger(HookBase):
         self.file = None
 
     def before_train(self) -> None:
-        self.file = open(self.trainer.out_dir / "metrics.jsonl", "a")  # noqa: SIM115 (closed in after_train)
+        self.path = self.trainer.out_dir / "metrics.jsonl"
+        with named_os_errors(self.path):
+            _drop_partial_last_line(self.path)
+            self.file = open(self.path, "a")  # noqa: SIM115 (closed in after_train)
 
     def after_step(self) -> None:
         t = self.trainer
@@ -105,20 +122,23 @@ class MetricsLogger(HookBase):
         values = t.last_values
         lr = t.optimizer.param_groups[0]["lr"]
         record = {"step": t.step, "lr": lr, "samples_per_s": t.samples_per_s, "data_fraction": t.data_fraction,
-                  "skipped_steps": t.skipped_steps, **values}
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
+                  "skipped_steps": t.skipped_steps, "skipped_samples": getattr(t, "skipped_samples", 0), **values}
+        with named_os_errors(self.path):
+            self.file.write(json.dumps(record) + "\n")
+            self.file.flush()
         log.info("step %d loss %.4f lr %.2e %.1f samples/s", t.step, values["total"], lr, t.samples_per_s)
         if t.writer is not None:
-            for key, value in values.items():
-                t.writer.add_scalar(f"loss/{key}", value, t.step)
-            t.writer.add_scalar("train/lr", lr, t.step)
-            t.writer.add_scalar("train/samples_per_s", t.samples_per_s, t.step)
+            with named_os_errors(t.out_dir / "tensorboard"):
+                for key, value in values.items():
+                    t.writer.add_scalar(f"loss/{key}", value, t.step)
+                t.writer.add_scalar("train/lr", lr, t.step)
+                t.writer.add_scalar("train/samples_per_s", t.samples_per_s, t.step)
 
     def after_train(self) -> None:
         if self.file is not None:
-            self.file.close()
-            self.file = None
+            file, self.file = self.file, None
+            with named_os_errors(self.path):
+                file.close()
 
 
 class PeriodicValidation(HookBase):
@@ -227,14 +247,15 @@ class LearningCurve(HookBase):
     def _record(self) -> None:
         t = self.trainer
         record = {"step": t.step, **self.evaluate()}
-        with open(self.path, "a") as handle:
+        with named_os_errors(self.path), open(self.path, "a") as handle:
             handle.write(json.dumps(record) + "\n")
         log.info("learning curve at step %d: y %.1f° x %.1f° t %.2f cm (constant predictor y %.1f° x %.1f°)",
                  t.step, record["y_deg"], record["x_deg"], record["t_cm"], record["constant_y_deg"],
                  record["constant_x_deg"])
         if t.writer is not None:
-            for key in ("y_deg", "x_deg", "t_cm"):
-                t.writer.add_scalar(f"curve/{key}", record[key], t.step)
+            with named_os_errors(t.out_dir / "tensorboard"):
+                for key in ("y_deg", "x_deg", "t_cm"):
+                    t.writer.add_scalar(f"curve/{key}", record[key], t.step)
 
 
 class PreciseBatchNorm(HookBase):

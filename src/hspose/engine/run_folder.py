@@ -22,6 +22,7 @@ import logging
 import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -204,6 +205,21 @@ def claim_run_folder(out_dir: str | os.PathLike, *, resume: bool, force: bool) -
     return folder
 
 
+class _FailingLogFile(logging.FileHandler):
+    """A FileHandler that keeps its first OSError (a full disk) for :meth:`RunLog.check` instead of
+    printing logging's traceback for every record."""
+
+    failure: OSError | None = None
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 (logging's name)
+        error = sys.exc_info()[1]
+        if isinstance(error, OSError):
+            if self.failure is None:
+                self.failure = OSError(error.errno, error.strerror or str(error), self.baseFilename)
+            return
+        super().handleError(record)
+
+
 class RunLog:
     """Copies the ``hspose`` log into ``out_dir/train.log`` from :meth:`start` to :meth:`stop`.
 
@@ -241,7 +257,7 @@ class RunLog:
         self.stop_collecting()
         if self.handler is not None:
             return
-        handler = logging.FileHandler(out_dir / "train.log")
+        handler = _FailingLogFile(out_dir / "train.log")
         handler.setFormatter(logging.Formatter(self.FORMAT))
         for record in self.early:
             handler.handle(record)
@@ -250,6 +266,11 @@ class RunLog:
         root.addHandler(handler)
         root.setLevel(logging.INFO)
         self.handler = handler
+
+    def check(self) -> None:
+        """Raise the OSError (naming train.log) of a record the log file could not take."""
+        if self.handler is not None and self.handler.failure is not None:
+            raise self.handler.failure
 
     def stop(self) -> None:
         self.stop_collecting()

@@ -20,6 +20,7 @@ import logging
 import os
 import random
 import re
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -36,6 +37,7 @@ from hspose.config import ExperimentConfig, config_to_dict, model_config, save_c
 from hspose.data.augment import Augmenter
 from hspose.data.datasets import MixedDataset, MixedSourceSampler, PoseDataset
 from hspose.engine.distributed import DistributedContext, process_group
+from hspose.engine.faults import SkipUnreadable, collate_with_skips, worker_death
 from hspose.engine.hooks import (
     HookBase,
     LearningCurve,
@@ -154,6 +156,7 @@ class Trainer:
         self.pool_generator = torch.Generator().manual_seed(config.seed + 2)
         self.step = 0
         self.skipped_steps = 0
+        self.skipped_samples = 0  # training samples whose files could not be read, replaced (engine.faults)
         self.scaler = None
         if config.train.amp == "fp16" and device.type == "cuda":
             self.scaler = torch.amp.GradScaler("cuda")
@@ -205,6 +208,7 @@ class Trainer:
             "scaler": self.scaler.state_dict() if self.scaler else None,
             "step": self.step,
             "skipped_steps": self.skipped_steps,
+            "skipped_samples": self.skipped_samples,
             # save_checkpoint stores numpy's key array as a tensor (checkpoint.to_plain)
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
@@ -256,6 +260,7 @@ class Trainer:
         if self.scaler and data.get("scaler"):
             self.scaler.load_state_dict(data["scaler"])
         self.step, self.skipped_steps = int(data["step"]), int(data.get("skipped_steps", 0))
+        self.skipped_samples = int(data.get("skipped_samples", 0))
         rng = data["rng"]
         random.setstate(rng["python"])
         name, keys, *rest = rng["numpy"]
@@ -275,14 +280,16 @@ class Trainer:
         return self._datasets
 
     def _data_loader(self, sampler: Sampler[int], seed_offset: int) -> DataLoader:
+        """Batches of (samples, names of unreadable items skipped for them) (:mod:`hspose.engine.faults`)."""
         dataset, _ = self.datasets()
         workers = self.config.data.workers
         # Its own generator: creating an iterator draws a base seed, which must not come from the
         # global RNG that dropout uses (a resumed run creates its iterator at another point).
         generator = torch.Generator().manual_seed(self.config.seed + seed_offset)
-        return DataLoader(dataset, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
-                          collate_fn=collate, generator=generator, pin_memory=self.device.type == "cuda",
-                          prefetch_factor=4 if workers else None, drop_last=True)
+        return DataLoader(SkipUnreadable(dataset, dataset.item_name), batch_size=self.config.train.batch_size,
+                          sampler=sampler, num_workers=workers, collate_fn=collate_with_skips, generator=generator,
+                          pin_memory=self.device.type == "cuda", prefetch_factor=4 if workers else None,
+                          drop_last=True)
 
     def loader(self) -> DataLoader:
         """Training batches from the current step on: this rank's share of the sample positions."""
@@ -290,8 +297,25 @@ class Trainer:
         batch = self.config.train.batch_size
         total_positions = self.config.train.steps * self.world * batch
         base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
-        sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
-        return self._data_loader(sampler, seed_offset=3 + self.rank)
+        self.sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
+        return self._data_loader(self.sampler, seed_offset=3 + self.rank)
+
+    def step_samples(self, step: int) -> list[str]:
+        """The frames and instances this rank draws at ``step`` (for fault messages)."""
+        dataset, _ = self.datasets()
+        return [dataset.item_name(self.sampler.base.index_at(p)) for p in self.sampler.positions(step)]
+
+    def _reporting_skips(self, loader):
+        for batch, skipped in loader:
+            self.report_skipped(skipped)
+            yield batch
+
+    def report_skipped(self, skipped: list[str]) -> None:
+        """Count and name the training samples that could not be read (replaced by the next item)."""
+        self.skipped_samples += len(skipped)
+        for name in skipped:
+            log.warning("step %d: skipped an unreadable sample, %s (%d skipped so far)", self.step + 1, name,
+                        self.skipped_samples)
 
     # ------------------------------------------------------------------ one step
     def train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
@@ -352,7 +376,7 @@ class Trainer:
                                      seed=self.config.seed, start=first)
         loader = self._data_loader(sampler, seed_offset=4)
         generator = torch.Generator().manual_seed(self.config.seed + 5)
-        recompute_batch_norm(self.model, loader, self.device, generator)
+        recompute_batch_norm(self.model, self._reporting_skips(loader), self.device, generator)
         log.info("BatchNorm statistics recomputed over %d batches", num_batches)
 
     # ------------------------------------------------------------------ hooks and the loop
@@ -420,6 +444,33 @@ class Trainer:
             self.run_folder.release()
             self.run_folder = None
 
+    def _loop(self) -> None:
+        start, start_step = time.perf_counter(), self.step
+        self.data_time, tic = 0.0, time.perf_counter()
+        iterator = iter(self.loader())
+        try:
+            for batch, skipped in iterator:
+                self.data_time += time.perf_counter() - tic
+                self.report_skipped(skipped)
+                for hook in self.hooks:
+                    hook.before_step()
+                self.last_values, _ = self.train_step(batch)
+                elapsed = max(time.perf_counter() - start, 1e-9)
+                self.samples_per_s = (self.step - start_step) * self.config.train.batch_size * self.world / elapsed
+                self.data_fraction = self.data_time / elapsed
+                for hook in self.hooks:
+                    hook.after_step()
+                self.run_log.check()  # a train.log that can no longer be written ends the run here
+                if self.stop_requested:
+                    break
+                tic = time.perf_counter()
+        except RuntimeError as error:  # a killed DataLoader worker: one line, and how to resume
+            fault = worker_death(error, iterator, self.step, start_step, self.step_samples,
+                                 latest_checkpoint(self.out_dir) if self.is_main else None)
+            if fault is None:
+                raise
+            raise fault from None
+
     def run(self) -> dict:
         """Train from the current step to ``train.steps`` (or until a stop request), running the hooks."""
         try:
@@ -433,25 +484,18 @@ class Trainer:
         try:
             for hook in self.hooks:
                 hook.before_train()
-            start, start_step = time.perf_counter(), self.step
-            self.data_time, tic = 0.0, time.perf_counter()
-            for batch in self.loader():
-                self.data_time += time.perf_counter() - tic
-                for hook in self.hooks:
-                    hook.before_step()
-                self.last_values, _ = self.train_step(batch)
-                elapsed = max(time.perf_counter() - start, 1e-9)
-                self.samples_per_s = (self.step - start_step) * self.config.train.batch_size * self.world / elapsed
-                self.data_fraction = self.data_time / elapsed
-                for hook in self.hooks:
-                    hook.after_step()
-                if self.stop_requested:
-                    break
-                tic = time.perf_counter()
+            self._loop()
+            self.run_log.check()
         finally:
+            failures = []
             for hook in self.hooks:
-                hook.after_train()
+                try:
+                    hook.after_train()
+                except Exception as error:  # every hook closes its files, even after another failed
+                    failures.append(error)
             self._release_out_dir()
+            if failures and sys.exc_info()[1] is None:
+                raise failures[0]
         return {"step": self.step, "skipped_steps": self.skipped_steps, "last": self.last_values,
                 "interrupted": self._stop_signal is not None}
 
