@@ -57,6 +57,29 @@ def test_a_lock_left_by_a_killed_run_is_free(tmp_path):
     claim_run_folder(out, resume=True, force=False).release()
 
 
+def test_forked_children_do_not_keep_the_lock(tmp_path):
+    """DataLoader workers are forked from the trainer: were it SIGKILLed, a worker still alive for
+    a few seconds must not keep the folder locked against the --resume."""
+    out = tmp_path / "run"
+    folder = claim_run_folder(out, resume=False, force=False)
+    ready, started = os.pipe()
+    child = os.fork()
+    if child == 0:  # a worker outliving its parent
+        os.write(started, b"x")  # its start-up (the at-fork handlers) is over
+        time.sleep(3)
+        os._exit(0)
+    try:
+        os.read(ready, 1)
+        os.close(folder._fd)  # the parent dies without releasing (the kernel closes its descriptors)
+        folder._fd = None
+        claim_run_folder(out, resume=True, force=False).release()  # while the child still lives
+        assert os.waitpid(child, os.WNOHANG) == (0, 0)
+    finally:
+        os.waitpid(child, 0)
+        os.close(ready)
+        os.close(started)
+
+
 def test_force_moves_a_run_aside_and_claims_a_fresh_folder(tmp_path):
     out = tmp_path / "run"
     (out / "checkpoints").mkdir(parents=True)

@@ -85,7 +85,24 @@ def _holder(path: Path) -> str:
     return f" (pid {text})" if text.isdigit() else ""
 
 
+_HELD: set[int] = set()  # lock descriptors of this process
+_AT_FORK_REGISTERED = False
+
+
+def _close_in_child() -> None:
+    # A forked child (a DataLoader worker) shares the lock's open file: were the parent SIGKILLed,
+    # its surviving workers would keep the folder locked. The child closes its copy at once.
+    for fd in list(_HELD):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD.clear()
+
+
 def _lock(path: Path) -> int:
+    global _AT_FORK_REGISTERED
+    if not _AT_FORK_REGISTERED and hasattr(os, "register_at_fork"):
+        os.register_at_fork(after_in_child=_close_in_child)
+        _AT_FORK_REGISTERED = True
     """An fd holding an exclusive flock on the file now at ``path``; RunFolderBusy if another holds it."""
     while True:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -105,6 +122,7 @@ def _lock(path: Path) -> int:
         if now_there is not None and (now_there.st_dev, now_there.st_ino) == (mine.st_dev, mine.st_ino):
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
+            _HELD.add(fd)
             return fd
         os.close(fd)  # the file was unlinked or moved after we opened it: lock the one there now
 
@@ -145,6 +163,7 @@ class RunFolder:
             return
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.out_dir / LOCK_NAME)
+        _HELD.discard(self._fd)
         os.close(self._fd)
         self._fd = None
         if remove_if_empty and self._created:
@@ -196,6 +215,7 @@ def claim_run_folder(out_dir: str | os.PathLike, *, resume: bool, force: bool) -
             log.warning("moved the earlier run in %s aside to %s", out_dir, aside)
             out_dir.mkdir()
             old_fd, folder = fd, RunFolder(out_dir, _lock(lock_path), True)
+            _HELD.discard(old_fd)
             os.close(old_fd)
         for orphan in remove_orphan_temps(out_dir / "checkpoints"):
             log.info("removed the unfinished checkpoint write %s", orphan)
