@@ -1,7 +1,7 @@
 """Soak: long runs of ``predict --stream`` and ``train`` must neither leak memory nor slow down.
 
     python benchmarks/soak.py                          # 2,000 stream frames, 3,000 demo steps
-    python benchmarks/soak.py --frames 200 --steps 150 --plot /tmp/soak.png   # a short check
+    python benchmarks/soak.py --frames 200 --steps 150 --plot soak-short.png   # a short check
 
 1. ``hspose predict --stream`` over ``--frames`` frames (synthetic test frames repeated) with a
    fixed-mask detector (this file's :class:`FixedMasks`: the same masks every frame, so the work
