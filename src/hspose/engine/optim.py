@@ -27,7 +27,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["Ranger", "build_optimizer", "centralize_gradient"]
+__all__ = ["Ranger", "build_optimizer", "centralize_gradient", "parameter_groups"]
 
 
 def centralize_gradient(grad: Tensor) -> Tensor:
@@ -123,6 +123,21 @@ class Ranger(torch.optim.RAdam):
                     slow.add_(p - slow, alpha=alpha)
                     p.copy_(slow)
         return loss
+
+
+def parameter_groups(model: torch.nn.Module, excluded_prefixes) -> list:
+    """The model's parameters, with those whose names start with one of ``excluded_prefixes`` in a
+    group of their own without gradient centralisation; every prefix must name a parameter."""
+    params = list(model.named_parameters())
+    if not excluded_prefixes:
+        return [p for _, p in params]
+    unknown = [prefix for prefix in excluded_prefixes if not any(name.startswith(prefix) for name, _ in params)]
+    if unknown:
+        raise ValueError(f"optim.gradient_centralization_exclude: no parameter is named {unknown[0]!r}…")
+    excluded = [p for name, p in params if name.startswith(tuple(excluded_prefixes))]
+    ids = {id(p) for p in excluded}
+    return [{"params": [p for _, p in params if id(p) not in ids]},
+            {"params": excluded, "gradient_centralization": False}]
 
 
 def build_optimizer(

@@ -29,7 +29,7 @@ from pathlib import Path
 from hspose.fileio import remove_orphan_temps
 
 __all__ = ["LOCK_NAME", "RunFolder", "RunFolderBusy", "claim_run_folder", "holds_a_run", "RunLog",
-           "checkpoints_newest_first", "latest_checkpoint", "git_revision"]
+           "checkpoints_newest_first", "latest_checkpoint", "newest_intact_checkpoint", "git_revision"]
 
 LOCK_NAME = ".hspose-train.lock"
 CHECKPOINT_PATTERN = re.compile(r"step_(\d+)\.pt$")
@@ -46,6 +46,32 @@ def checkpoints_newest_first(out_dir: str | os.PathLike) -> list[Path]:
 def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     found = checkpoints_newest_first(out_dir)
     return found[0] if found else None
+
+
+def newest_intact_checkpoint(out_dir: str | os.PathLike) -> tuple[Path, dict] | None:
+    """(path, contents) of the newest checkpoint of ``out_dir`` that loads, or None without any.
+
+    A damaged one (unreadable, failing its checksum) is reported and the one before it tried; one
+    that names code is an error (someone put it there: a person must look, not a fallback).
+    """
+    from hspose.checkpoint import load_checkpoint
+    from hspose.safe_pickle import UnsafePickleError
+
+    candidates = checkpoints_newest_first(out_dir)
+    for path in candidates:
+        try:
+            data = load_checkpoint(path)
+        except UnsafePickleError:
+            raise
+        except ValueError as error:
+            log.warning("%s; falling back to the previous checkpoint", error)
+            continue
+        if path != candidates[0]:
+            log.warning("resuming from %s, the newest intact checkpoint", path)
+        return path, data
+    if candidates:
+        raise ValueError(f"no intact checkpoint in {Path(out_dir) / 'checkpoints'}: all {len(candidates)} are damaged")
+    return None
 
 
 def git_revision() -> str:

@@ -50,21 +50,21 @@ from hspose.engine.hooks import (
     TensorBoardWriter,
     constant_axes,
 )
-from hspose.engine.optim import build_optimizer
+from hspose.engine.optim import build_optimizer, parameter_groups
 from hspose.engine.precise_bn import batch_norms, recompute_batch_norm
+from hspose.engine.rng_state import capture_rng, restore_rng
 from hspose.engine.run_folder import (
     RunFolder,
     RunLog,
-    checkpoints_newest_first,
     claim_run_folder,
     git_revision,
     latest_checkpoint,
+    newest_intact_checkpoint,
 )
 from hspose.engine.sampling import RankSampler
 from hspose.engine.schedule import build_scheduler
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
-from hspose.safe_pickle import UnsafePickleError
 from hspose.structures import PoseSample, collate
 
 __all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint", "collate", "training_axes"]
@@ -181,18 +181,7 @@ class Trainer:
         """Ranger over the model's parameters; ``optim.gradient_centralization_exclude`` names the
         parameters (name prefixes) whose gradients are not centralised."""
         o = self.config.optim
-        params = list(model.named_parameters())
-        excluded = [p for name, p in params if name.startswith(tuple(o.gradient_centralization_exclude))]
-        if o.gradient_centralization_exclude:
-            known = [prefix for prefix in o.gradient_centralization_exclude
-                     if not any(name.startswith(prefix) for name, _ in params)]
-            if known:
-                raise ValueError(f"optim.gradient_centralization_exclude: no parameter is named {known[0]!r}…")
-            ids = {id(p) for p in excluded}
-            groups = [{"params": [p for _, p in params if id(p) not in ids]},
-                      {"params": excluded, "gradient_centralization": False}]
-        else:
-            groups = [p for _, p in params]
+        groups = parameter_groups(model, o.gradient_centralization_exclude)
         if len(o.betas) != 2:
             raise ValueError(f"optim.betas must be two numbers (β1, β2), got {o.betas}")
         return build_optimizer(groups, lr=o.lr, betas=tuple(o.betas), lookahead_steps=o.lookahead_steps,
@@ -209,10 +198,7 @@ class Trainer:
             "step": self.step,
             "skipped_steps": self.skipped_steps,
             "skipped_samples": self.skipped_samples,
-            # save_checkpoint stores numpy's key array as a tensor (checkpoint.to_plain)
-            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-                    "augment": self.augment_generator.get_state(), "pool": self.pool_generator.get_state()},
+            "rng": capture_rng(self.augment_generator, self.pool_generator),
             "config": config_to_dict(self.config),
             "seed": self.config.seed,
             "git_revision": git_revision(),
@@ -228,23 +214,11 @@ class Trainer:
 
     def _resume_latest(self) -> None:
         """Resume from the newest checkpoint that loads; a damaged one is reported and skipped."""
-        candidates = checkpoints_newest_first(self.out_dir)
-        if not candidates:
+        found = newest_intact_checkpoint(self.out_dir)
+        if found is None:
             log.info("no checkpoint in %s: starting from scratch", self.out_dir)
             return
-        for path in candidates:
-            try:
-                data = load_checkpoint(path)
-            except UnsafePickleError:
-                raise  # a checkpoint that names code was put there: a person must look, not a fallback
-            except ValueError as error:  # unreadable or failing its checksum: a damaged file
-                log.warning("%s; falling back to the previous checkpoint", error)
-                continue
-            if path != candidates[0]:
-                log.warning("resuming from %s, the newest intact checkpoint", path)
-            self.load(path, data)
-            return
-        raise ValueError(f"no intact checkpoint in {self.out_dir / 'checkpoints'}: all {len(candidates)} are damaged")
+        self.load(*found)
 
     def load(self, path: Path, data: dict | None = None) -> None:
         """Restore the training state of checkpoint ``path`` (``data``: its already-read contents)."""
@@ -261,15 +235,7 @@ class Trainer:
             self.scaler.load_state_dict(data["scaler"])
         self.step, self.skipped_steps = int(data["step"]), int(data.get("skipped_steps", 0))
         self.skipped_samples = int(data.get("skipped_samples", 0))
-        rng = data["rng"]
-        random.setstate(rng["python"])
-        name, keys, *rest = rng["numpy"]
-        np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
-        torch.set_rng_state(rng["torch"])
-        if rng.get("cuda") is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
-        self.augment_generator.set_state(rng["augment"])
-        self.pool_generator.set_state(rng["pool"])
+        restore_rng(data["rng"], self.augment_generator, self.pool_generator)
         log.info("resumed from %s at step %d", path, self.step)
 
     # ------------------------------------------------------------------ data
