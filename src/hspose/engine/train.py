@@ -245,26 +245,29 @@ class Trainer:
             self._datasets = build_datasets(self.config)
         return self._datasets
 
-    def _data_loader(self, sampler: Sampler[int], seed_offset: int) -> DataLoader:
-        """Batches of (samples, names of unreadable items skipped for them) (:mod:`hspose.engine.faults`)."""
+    def _data_loader(self, sampler: Sampler[int], seed_offset: int, skipping: bool = True) -> DataLoader:
+        """Batches of ``sampler``'s items; ``skipping``: (samples, names of the unreadable items
+        replaced for them) (:mod:`hspose.engine.faults`), else the samples alone."""
         dataset, _ = self.datasets()
         workers = self.config.data.workers
         # Its own generator: creating an iterator draws a base seed, which must not come from the
         # global RNG that dropout uses (a resumed run creates its iterator at another point).
         generator = torch.Generator().manual_seed(self.config.seed + seed_offset)
-        return DataLoader(SkipUnreadable(dataset, dataset.item_name), batch_size=self.config.train.batch_size,
-                          sampler=sampler, num_workers=workers, collate_fn=collate_with_skips, generator=generator,
+        source = SkipUnreadable(dataset, dataset.item_name) if skipping else dataset
+        return DataLoader(source, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
+                          collate_fn=collate_with_skips if skipping else collate, generator=generator,
                           pin_memory=self.device.type == "cuda", prefetch_factor=4 if workers else None,
                           drop_last=True)
 
-    def loader(self) -> DataLoader:
-        """Training batches from the current step on: this rank's share of the sample positions."""
+    def loader(self, skipping: bool = False) -> DataLoader:
+        """Training batches from the current step on: this rank's share of the sample positions
+        (``skipping``: as the loop reads them, with the unreadable items replaced and named)."""
         dataset, probabilities = self.datasets()
         batch = self.config.train.batch_size
         total_positions = self.config.train.steps * self.world * batch
         base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
         self.sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
-        return self._data_loader(self.sampler, seed_offset=3 + self.rank)
+        return self._data_loader(self.sampler, seed_offset=3 + self.rank, skipping=skipping)
 
     def step_samples(self, step: int) -> list[str]:
         """The frames and instances this rank draws at ``step`` (for fault messages)."""
@@ -413,7 +416,7 @@ class Trainer:
     def _loop(self) -> None:
         start, start_step = time.perf_counter(), self.step
         self.data_time, tic = 0.0, time.perf_counter()
-        iterator = iter(self.loader())
+        iterator = iter(self.loader(skipping=True))
         try:
             for batch, skipped in iterator:
                 self.data_time += time.perf_counter() - tic
