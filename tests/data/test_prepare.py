@@ -6,7 +6,7 @@ import pytest
 
 from hspose.cli import main as cli_main
 from hspose.data.nocs import read_label, read_list, read_model_points, read_mug_meta
-from hspose.data.prepare import prepare
+from hspose.prepare import prepare
 
 
 def rotation_error_deg(a, b):
@@ -58,8 +58,14 @@ def test_model_pickles_nocs_units_and_mug_meta(prepared_tree):
     mug = models["mug_a_norm"]
     assert abs(np.linalg.norm(2 * np.abs(mug).max(0)) - 1) < 1e-6
     shift, scale = read_mug_meta(root / "obj_models" / "mug_meta.pkl")["mug_a_norm"]
-    # Body axis at x = -0.01 m in the model; NOCS = metric / ‖extents‖: shift ≈ +0.01/‖e‖.
-    assert abs(shift[0] - 0.01 / np.linalg.norm([0.1, 0.1, 0.08])) < 0.01 and 0 < scale < 1
+    # By hand: the mug's tight box spans x -0.05..0.05, y -0.05..0.05, z -0.04..0.04 m (NOCS = metric
+    # / its diagonal ‖(0.1, 0.1, 0.08)‖). The body (x -0.05..0.03, diameter the z extent 0.08) has its
+    # axis at x = -0.01 m, so the shift is +0.01 m along x; after it the box reaches (0.06, 0.05,
+    # 0.04) m from the axis, so scale = ‖(0.1, 0.1, 0.08)‖ / ‖2 · (0.06, 0.05, 0.04)‖.
+    diagonal = np.linalg.norm([0.1, 0.1, 0.08])
+    assert abs(shift[0] * diagonal - 0.01) < 0.001  # within 1 mm
+    assert shift[1] == 0 and shift[2] == 0
+    assert scale == pytest.approx(diagonal / np.linalg.norm([0.12, 0.10, 0.08]), rel=1e-4)
     camera = read_model_points(root / "obj_models" / "camera_train.pkl")
     assert list(camera) == ["0123abcd"]
 
@@ -220,7 +226,7 @@ def test_redo_prepares_everything_again(raw_tree, tmp_path, capsys):
 
 
 def test_gt_pickles_are_found_once_under_each_naming(tmp_path):
-    from hspose.data.prepare_frames import FrameContext, PrepareConfig, gt_candidates
+    from hspose.prepare.frames import FrameContext, PrepareConfig, gt_candidates
 
     camera, real = tmp_path / "gts" / "val", tmp_path / "gts" / "real_test"
     camera.mkdir(parents=True)
@@ -236,7 +242,7 @@ def test_gt_pickles_are_found_once_under_each_naming(tmp_path):
 
 
 def test_every_layout_table_names_every_split():
-    from hspose.data.layout import LIST_FILES, MODEL_PICKLES, NOCS_SUBSETS, SPLITS, TEST_SPLITS
+    from hspose.nocs_layout import LIST_FILES, MODEL_PICKLES, NOCS_SUBSETS, SPLITS, TEST_SPLITS
 
     # prepare indexes each table by (source, split) of SPLITS; a split missing from one is a KeyError there
     assert set(MODEL_PICKLES) == set(LIST_FILES) == set(NOCS_SUBSETS) == set(SPLITS)

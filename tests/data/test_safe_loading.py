@@ -113,7 +113,7 @@ def test_a_dataset_of_refused_labels_is_an_error_naming_one(prepared_tree, tmp_p
 
 
 def test_prepare_drops_a_frame_whose_ground_truth_names_code(raw_tree, tmp_path):
-    from hspose.data.prepare import prepare
+    from hspose.prepare import prepare
 
     root = tmp_path / "raw"
     shutil.copytree(raw_tree[0], root)

@@ -14,16 +14,17 @@ from pathlib import Path
 import numpy as np
 
 from hspose import safe_pickle
-from hspose.data.camera import load_depth, read_png
-from hspose.fileio import atomic_write, atomic_write_text
+from hspose.data.images import load_depth, read_png
+from hspose.fileio import atomic_write_pickle, atomic_write_text
+from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 from hspose.nocs_label import LABEL_KEYS, TruthRow, label_dict
+from hspose.nocs_layout import SOURCES, intrinsics_path
 
 __all__ = [
     "MetaEntry",
     "BACKGROUND_ID",
     "LABEL_KEYS",
     "TruthRow",
-    "read_color",
     "read_depth",
     "read_mask",
     "read_coord",
@@ -41,7 +42,7 @@ __all__ = [
     "write_list",
     "read_mug_handle",
     "mug_handle_lookup",
-    "write_pickle",
+    "intrinsics_for",
 ]
 
 BACKGROUND_ID = 255  # mask value of background pixels
@@ -55,16 +56,6 @@ class MetaEntry:
     class_id: int  # 1-based NOCS class, 0 = background / distractor
     model_name: str
     synset: str | None = None
-
-
-def read_color(path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB (a 4th channel, present in some frames, is cut)."""
-    image = read_png(path, "color PNG")
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] < 3:
-        raise ValueError(f"{path}: color image has shape {image.shape}, expected (H, W, 3)")
-    return np.ascontiguousarray(image[:, :, :3])
 
 
 def read_depth(path) -> np.ndarray:
@@ -171,14 +162,9 @@ def read_pickle(path, what: str = "pickle", required: tuple[str, ...] = (), mapp
     return data
 
 
-def write_pickle(path, data) -> None:
-    """Write atomically (temporary file + rename) so an interrupted run never leaves a truncated file."""
-    atomic_write(path, lambda handle: pickle.dump(data, handle, protocol=pickle.HIGHEST_PROTOCOL), fsync=False)
-
-
 def write_label(path, rows: list[TruthRow], test_split: bool) -> None:
     """Write ``<frame>_label.pkl`` (:func:`hspose.nocs_label.label_dict`) atomically."""
-    write_pickle(path, label_dict(rows, test_split))
+    atomic_write_pickle(path, label_dict(rows, test_split), fsync=False)
 
 
 def read_label(path) -> dict:
@@ -339,3 +325,14 @@ def mug_handle_lookup(table: dict[str, np.ndarray], scene: str, frame: str) -> i
     if values is None or not 0 <= index < len(values):
         return None
     return int(values[index])
+
+
+def intrinsics_for(root, source: str) -> Intrinsics:
+    """``ROOT/intrinsics.json`` when present (entry ``source`` if it has several), else the standard
+    REAL275 (``source`` "Real") or CAMERA25 ("CAMERA") intrinsics."""
+    if source not in SOURCES:
+        raise ValueError(f"source must be 'Real' or 'CAMERA', got {source!r}")
+    path = intrinsics_path(root)
+    if path.is_file():
+        return Intrinsics.from_json(path, key=source)
+    return REAL275 if source == "Real" else CAMERA25

@@ -14,11 +14,26 @@ from typing import NamedTuple
 import numpy as np
 
 from hspose.categories import MUG_ID, to_nocs_class_id
+from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.geometry.mug import mug_recentring, recentre_mug_pose
 from hspose.nocs_label import TruthRow, label_dict, similarity_matrix
+from hspose.nocs_layout import (
+    COLOR,
+    COORD,
+    DEPTH,
+    MASK,
+    META,
+    TRUTH,
+    default_detections_dir,
+    detection_name,
+    frame_image_path,
+    gt_pickle_path,
+    scene_frame_rel,
+)
+from hspose.nocs_layout import frame_prefix as layout_frame_prefix
 
 from . import writer
-from .detections import mask_bbox, simulate_detections
+from .detections import simulate_detections
 from .meshes import InstanceModel
 from .options import SynthOptions
 from .render import PosedMesh, RenderResult, pixel_directions, render, rows_times, table_triangles
@@ -26,18 +41,19 @@ from .scene import CameraView, Intrinsics, SceneLayout, sample_layout, sample_vi
 from .sensor import apply_sensor
 from .shade import grain_texture, shade
 
-__all__ = ["FrameMaker", "FrameKey", "ObjectPose", "RenderedView", "VisibleObject", "frame_prefix",
+__all__ = ["FrameMaker", "FrameKey", "RigidPose", "RenderedView", "VisibleObject", "frame_prefix",
            "IMAGE_STYLES", "MIN_PIXELS", "SPLIT_CODES"]
 
 SPLIT_CODES = {"train": 1, "test": 2}
 MIN_PIXELS = 64  # SPD drops instances with fewer depth pixels; truth follows the same rule
 IMAGE_STYLES = {"color": "photo", "depth": "photo", "mask": "runs", "coord": "labels"}  # writer.PNG_STYLES
+_IMAGE_SUFFIXES = {"color": COLOR, "depth": DEPTH, "mask": MASK, "coord": COORD}
 
 
 def frame_prefix(out_dir: Path, split: str, index: int, frames_per_scene: int) -> tuple[Path, int, int]:
     """(``DIR/Real/<split>/scene_<k>/<ffff>``, scene k (1-based), frame within the scene)."""
     scene, frame = index // frames_per_scene + 1, index % frames_per_scene
-    return Path(out_dir) / "Real" / split / f"scene_{scene}" / f"{frame:04d}", scene, frame
+    return layout_frame_prefix(out_dir, "Real", scene_frame_rel(split, scene, frame)), scene, frame
 
 
 class FrameKey(NamedTuple):
@@ -47,8 +63,8 @@ class FrameKey(NamedTuple):
     frame: int  # within the scene
 
 
-class ObjectPose(NamedTuple):
-    """X_cam = rotation @ X_obj + translation."""
+class RigidPose(NamedTuple):
+    """An object's placement in the camera frame: X_cam = rotation @ X_obj + translation."""
 
     rotation: np.ndarray
     translation: np.ndarray
@@ -60,7 +76,7 @@ class RenderedView:
 
     layout: SceneLayout
     view: CameraView
-    poses: list[ObjectPose]
+    poses: list[RigidPose]
     result: RenderResult
     depth_mm: np.ndarray  # (H, W) uint16, after the sensor model
     counts: list[int]  # pixels with depth per object (0 for distractors)
@@ -71,7 +87,7 @@ class VisibleObject(NamedTuple):
 
     instance_id: int
     model: InstanceModel
-    pose: ObjectPose
+    pose: RigidPose
     pixels: np.ndarray  # (H, W) bool
     handle_visibility: int
 
@@ -127,7 +143,7 @@ class FrameMaker:
         view = sample_view(layout, intr, rng, o.distance, o.elevation_deg)
         poses, meshes = [], []
         for obj in layout.objects:
-            pose = ObjectPose(view.rotation @ obj.rotation, view.rotation @ (obj.position - view.eye))
+            pose = RigidPose(view.rotation @ obj.rotation, view.rotation @ (obj.position - view.eye))
             poses.append(pose)
             # Posed rather than transformed: embree keeps one acceleration structure per model.
             meshes.append(PosedMesh(obj.model.triangles, pose.rotation, pose.translation, key=obj.model.name))
@@ -191,7 +207,7 @@ class FrameMaker:
 
     def _test_files(self, key: FrameKey, visible: list[VisibleObject], depth_mm, distractor_masks, truth, rng):
         """The NOCS GT pickle (original mug frame) and the simulated detections (label poses)."""
-        rel = f"Real/{key.split}/scene_{key.scene}/{key.frame:04d}"
+        rel = frame_image_path("Real", scene_frame_rel(key.split, key.scene, key.frame))
         n = len(visible)
         class_ids = np.asarray(truth["class_ids"], np.int32)
         handle = np.asarray(truth["handle_visibility"], np.int32)
@@ -231,26 +247,19 @@ class FrameMaker:
     def write_frame(self, split: str, index: int) -> str:
         """Render frame ``index`` of ``split`` and write its files; returns 'skipped' or 'written'."""
         prefix, scene, frame = frame_prefix(self.out_dir, split, index, self.options.frames_per_scene)
-        truth_path = Path(f"{prefix}_truth.pkl")
+        truth_path = Path(f"{prefix}{TRUTH}")
         if truth_path.exists():
             return "skipped"
         data = self.render_frame(split, index)
         level = self.options.png_compression
         for key, style in IMAGE_STYLES.items():
-            writer.write_png(Path(f"{prefix}_{key}.png"), data[key], level, style)
-        writer.write_text(Path(f"{prefix}_meta.txt"), data["meta"])
+            writer.write_png(Path(f"{prefix}{_IMAGE_SUFFIXES[key]}"), data[key], level, style)
+        writer.write_text(Path(f"{prefix}{META}"), data["meta"])
         if split == "test":
-            writer.write_pickle(
-                self.out_dir / "gts" / "real_test" / f"results_real_test_scene_{scene}_{frame:04d}.pkl",
-                data["gts"],
-            )
-            writer.write_pickle(
-                self.out_dir
-                / "segmentation_results"
-                / "REAL275"
-                / f"results_test_scene_{scene}_{frame:04d}.pkl",
-                data["detections"],
-            )
+            rel = scene_frame_rel(split, scene, frame)
+            writer.write_pickle(gt_pickle_path(self.out_dir, "Real", "test", rel), data["gts"])
+            writer.write_pickle(default_detections_dir(self.out_dir, "Real", "test") / detection_name("test", rel),
+                                data["detections"])
         writer.write_pickle(truth_path, data["truth"])  # last: marks the frame finished
         return "written"
 
@@ -270,7 +279,7 @@ def _truth(visible: list[VisibleObject], test_split: bool) -> dict:
     """Truth in the schema, units and frame of SPD's ``_label.pkl`` (mugs re-centred), plus ``sizes``,
     the metric box extents of each model."""
     rows = []
-    for obj in visible:
+    for obj in visible:  # each with at least MIN_PIXELS pixels: its mask's box is never empty
         model = obj.model
         diagonal = float(np.linalg.norm(model.extents))
         scale, translation, unit_size = diagonal, obj.pose.translation.copy(), model.extents / diagonal
@@ -278,7 +287,7 @@ def _truth(visible: list[VisibleObject], test_split: bool) -> dict:
             shift, mug_scale = mug_recentring(model.vertices / diagonal)
             scale, translation = recentre_mug_pose(diagonal, obj.pose.rotation, translation, shift, mug_scale)
             unit_size = 2 * np.abs((model.vertices / diagonal + shift) * mug_scale).max(axis=0)
-        rows.append(TruthRow(to_nocs_class_id(model.category), obj.instance_id, model.name, mask_bbox(obj.pixels),
+        rows.append(TruthRow(to_nocs_class_id(model.category), obj.instance_id, model.name, bbox_from_mask(obj.pixels),
                              scale, obj.pose.rotation, translation, obj.handle_visibility, size=unit_size))
     truth = label_dict(rows, test_split)
     truth["sizes"] = np.asarray([obj.model.extents for obj in visible], np.float32).reshape(len(rows), 3)
