@@ -22,13 +22,14 @@ import logging
 import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 from hspose.fileio import remove_orphan_temps
 
 __all__ = ["LOCK_NAME", "RunFolder", "RunFolderBusy", "claim_run_folder", "holds_a_run", "RunLog",
-           "checkpoints_newest_first", "latest_checkpoint", "git_revision"]
+           "checkpoints_newest_first", "latest_checkpoint", "newest_intact_checkpoint", "git_revision"]
 
 LOCK_NAME = ".hspose-train.lock"
 CHECKPOINT_PATTERN = re.compile(r"step_(\d+)\.pt$")
@@ -45,6 +46,32 @@ def checkpoints_newest_first(out_dir: str | os.PathLike) -> list[Path]:
 def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     found = checkpoints_newest_first(out_dir)
     return found[0] if found else None
+
+
+def newest_intact_checkpoint(out_dir: str | os.PathLike) -> tuple[Path, dict] | None:
+    """(path, contents) of the newest checkpoint of ``out_dir`` that loads, or None without any.
+
+    A damaged one (unreadable, failing its checksum) is reported and the one before it tried; one
+    that names code is an error (someone put it there: a person must look, not a fallback).
+    """
+    from hspose.checkpoint import load_checkpoint
+    from hspose.safe_pickle import UnsafePickleError
+
+    candidates = checkpoints_newest_first(out_dir)
+    for path in candidates:
+        try:
+            data = load_checkpoint(path)
+        except UnsafePickleError:
+            raise
+        except ValueError as error:
+            log.warning("%s; falling back to the previous checkpoint", error)
+            continue
+        if path != candidates[0]:
+            log.warning("resuming from %s, the newest intact checkpoint", path)
+        return path, data
+    if candidates:
+        raise ValueError(f"no intact checkpoint in {Path(out_dir) / 'checkpoints'}: all {len(candidates)} are damaged")
+    return None
 
 
 def git_revision() -> str:
@@ -84,7 +111,24 @@ def _holder(path: Path) -> str:
     return f" (pid {text})" if text.isdigit() else ""
 
 
+_HELD: set[int] = set()  # lock descriptors of this process
+_AT_FORK_REGISTERED = False
+
+
+def _close_in_child() -> None:
+    # A forked child (a DataLoader worker) shares the lock's open file: were the parent SIGKILLed,
+    # its surviving workers would keep the folder locked. The child closes its copy at once.
+    for fd in list(_HELD):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD.clear()
+
+
 def _lock(path: Path) -> int:
+    global _AT_FORK_REGISTERED
+    if not _AT_FORK_REGISTERED and hasattr(os, "register_at_fork"):
+        os.register_at_fork(after_in_child=_close_in_child)
+        _AT_FORK_REGISTERED = True
     """An fd holding an exclusive flock on the file now at ``path``; RunFolderBusy if another holds it."""
     while True:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -104,6 +148,7 @@ def _lock(path: Path) -> int:
         if now_there is not None and (now_there.st_dev, now_there.st_ino) == (mine.st_dev, mine.st_ino):
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
+            _HELD.add(fd)
             return fd
         os.close(fd)  # the file was unlinked or moved after we opened it: lock the one there now
 
@@ -144,6 +189,7 @@ class RunFolder:
             return
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.out_dir / LOCK_NAME)
+        _HELD.discard(self._fd)
         os.close(self._fd)
         self._fd = None
         if remove_if_empty and self._created:
@@ -195,6 +241,7 @@ def claim_run_folder(out_dir: str | os.PathLike, *, resume: bool, force: bool) -
             log.warning("moved the earlier run in %s aside to %s", out_dir, aside)
             out_dir.mkdir()
             old_fd, folder = fd, RunFolder(out_dir, _lock(lock_path), True)
+            _HELD.discard(old_fd)
             os.close(old_fd)
         for orphan in remove_orphan_temps(out_dir / "checkpoints"):
             log.info("removed the unfinished checkpoint write %s", orphan)
@@ -202,6 +249,21 @@ def claim_run_folder(out_dir: str | os.PathLike, *, resume: bool, force: bool) -
         folder.release(remove_if_empty=True)
         raise
     return folder
+
+
+class _FailingLogFile(logging.FileHandler):
+    """A FileHandler that keeps its first OSError (a full disk) for :meth:`RunLog.check` instead of
+    printing logging's traceback for every record."""
+
+    failure: OSError | None = None
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 (logging's name)
+        error = sys.exc_info()[1]
+        if isinstance(error, OSError):
+            if self.failure is None:
+                self.failure = OSError(error.errno, error.strerror or str(error), self.baseFilename)
+            return
+        super().handleError(record)
 
 
 class RunLog:
@@ -241,7 +303,7 @@ class RunLog:
         self.stop_collecting()
         if self.handler is not None:
             return
-        handler = logging.FileHandler(out_dir / "train.log")
+        handler = _FailingLogFile(out_dir / "train.log")
         handler.setFormatter(logging.Formatter(self.FORMAT))
         for record in self.early:
             handler.handle(record)
@@ -250,6 +312,11 @@ class RunLog:
         root.addHandler(handler)
         root.setLevel(logging.INFO)
         self.handler = handler
+
+    def check(self) -> None:
+        """Raise the OSError (naming train.log) of a record the log file could not take."""
+        if self.handler is not None and self.handler.failure is not None:
+            raise self.handler.failure
 
     def stop(self) -> None:
         self.stop_collecting()

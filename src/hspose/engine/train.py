@@ -20,6 +20,7 @@ import logging
 import os
 import random
 import re
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -36,6 +37,7 @@ from hspose.config import ExperimentConfig, config_to_dict, model_config, save_c
 from hspose.data.augment import Augmenter
 from hspose.data.datasets import MixedDataset, MixedSourceSampler, PoseDataset
 from hspose.engine.distributed import DistributedContext, process_group
+from hspose.engine.faults import SkipUnreadable, collate_with_skips, worker_death
 from hspose.engine.hooks import (
     HookBase,
     LearningCurve,
@@ -48,21 +50,21 @@ from hspose.engine.hooks import (
     TensorBoardWriter,
     constant_axes,
 )
-from hspose.engine.optim import build_optimizer
+from hspose.engine.optim import build_optimizer, parameter_groups
 from hspose.engine.precise_bn import batch_norms, recompute_batch_norm
+from hspose.engine.rng_state import capture_rng, restore_rng
 from hspose.engine.run_folder import (
     RunFolder,
     RunLog,
-    checkpoints_newest_first,
     claim_run_folder,
     git_revision,
     latest_checkpoint,
+    newest_intact_checkpoint,
 )
 from hspose.engine.sampling import RankSampler
 from hspose.engine.schedule import build_scheduler
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
-from hspose.safe_pickle import UnsafePickleError
 from hspose.structures import PoseSample, collate
 
 __all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint", "collate", "training_axes"]
@@ -154,6 +156,7 @@ class Trainer:
         self.pool_generator = torch.Generator().manual_seed(config.seed + 2)
         self.step = 0
         self.skipped_steps = 0
+        self.skipped_samples = 0  # training samples whose files could not be read, replaced (engine.faults)
         self.scaler = None
         if config.train.amp == "fp16" and device.type == "cuda":
             self.scaler = torch.amp.GradScaler("cuda")
@@ -178,18 +181,7 @@ class Trainer:
         """Ranger over the model's parameters; ``optim.gradient_centralization_exclude`` names the
         parameters (name prefixes) whose gradients are not centralised."""
         o = self.config.optim
-        params = list(model.named_parameters())
-        excluded = [p for name, p in params if name.startswith(tuple(o.gradient_centralization_exclude))]
-        if o.gradient_centralization_exclude:
-            known = [prefix for prefix in o.gradient_centralization_exclude
-                     if not any(name.startswith(prefix) for name, _ in params)]
-            if known:
-                raise ValueError(f"optim.gradient_centralization_exclude: no parameter is named {known[0]!r}…")
-            ids = {id(p) for p in excluded}
-            groups = [{"params": [p for _, p in params if id(p) not in ids]},
-                      {"params": excluded, "gradient_centralization": False}]
-        else:
-            groups = [p for _, p in params]
+        groups = parameter_groups(model, o.gradient_centralization_exclude)
         if len(o.betas) != 2:
             raise ValueError(f"optim.betas must be two numbers (β1, β2), got {o.betas}")
         return build_optimizer(groups, lr=o.lr, betas=tuple(o.betas), lookahead_steps=o.lookahead_steps,
@@ -205,10 +197,8 @@ class Trainer:
             "scaler": self.scaler.state_dict() if self.scaler else None,
             "step": self.step,
             "skipped_steps": self.skipped_steps,
-            # save_checkpoint stores numpy's key array as a tensor (checkpoint.to_plain)
-            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-                    "augment": self.augment_generator.get_state(), "pool": self.pool_generator.get_state()},
+            "skipped_samples": self.skipped_samples,
+            "rng": capture_rng(self.augment_generator, self.pool_generator),
             "config": config_to_dict(self.config),
             "seed": self.config.seed,
             "git_revision": git_revision(),
@@ -224,23 +214,11 @@ class Trainer:
 
     def _resume_latest(self) -> None:
         """Resume from the newest checkpoint that loads; a damaged one is reported and skipped."""
-        candidates = checkpoints_newest_first(self.out_dir)
-        if not candidates:
+        found = newest_intact_checkpoint(self.out_dir)
+        if found is None:
             log.info("no checkpoint in %s: starting from scratch", self.out_dir)
             return
-        for path in candidates:
-            try:
-                data = load_checkpoint(path)
-            except UnsafePickleError:
-                raise  # a checkpoint that names code was put there: a person must look, not a fallback
-            except ValueError as error:  # unreadable or failing its checksum: a damaged file
-                log.warning("%s; falling back to the previous checkpoint", error)
-                continue
-            if path != candidates[0]:
-                log.warning("resuming from %s, the newest intact checkpoint", path)
-            self.load(path, data)
-            return
-        raise ValueError(f"no intact checkpoint in {self.out_dir / 'checkpoints'}: all {len(candidates)} are damaged")
+        self.load(*found)
 
     def load(self, path: Path, data: dict | None = None) -> None:
         """Restore the training state of checkpoint ``path`` (``data``: its already-read contents)."""
@@ -256,15 +234,8 @@ class Trainer:
         if self.scaler and data.get("scaler"):
             self.scaler.load_state_dict(data["scaler"])
         self.step, self.skipped_steps = int(data["step"]), int(data.get("skipped_steps", 0))
-        rng = data["rng"]
-        random.setstate(rng["python"])
-        name, keys, *rest = rng["numpy"]
-        np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
-        torch.set_rng_state(rng["torch"])
-        if rng.get("cuda") is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
-        self.augment_generator.set_state(rng["augment"])
-        self.pool_generator.set_state(rng["pool"])
+        self.skipped_samples = int(data.get("skipped_samples", 0))
+        restore_rng(data["rng"], self.augment_generator, self.pool_generator)
         log.info("resumed from %s at step %d", path, self.step)
 
     # ------------------------------------------------------------------ data
@@ -274,24 +245,46 @@ class Trainer:
             self._datasets = build_datasets(self.config)
         return self._datasets
 
-    def _data_loader(self, sampler: Sampler[int], seed_offset: int) -> DataLoader:
+    def _data_loader(self, sampler: Sampler[int], seed_offset: int, skipping: bool = True) -> DataLoader:
+        """Batches of ``sampler``'s items; ``skipping``: (samples, names of the unreadable items
+        replaced for them) (:mod:`hspose.engine.faults`), else the samples alone."""
         dataset, _ = self.datasets()
         workers = self.config.data.workers
         # Its own generator: creating an iterator draws a base seed, which must not come from the
         # global RNG that dropout uses (a resumed run creates its iterator at another point).
         generator = torch.Generator().manual_seed(self.config.seed + seed_offset)
-        return DataLoader(dataset, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
-                          collate_fn=collate, generator=generator, pin_memory=self.device.type == "cuda",
-                          prefetch_factor=4 if workers else None, drop_last=True)
+        source = SkipUnreadable(dataset, dataset.item_name) if skipping else dataset
+        return DataLoader(source, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
+                          collate_fn=collate_with_skips if skipping else collate, generator=generator,
+                          pin_memory=self.device.type == "cuda", prefetch_factor=4 if workers else None,
+                          drop_last=True)
 
-    def loader(self) -> DataLoader:
-        """Training batches from the current step on: this rank's share of the sample positions."""
+    def loader(self, skipping: bool = False) -> DataLoader:
+        """Training batches from the current step on: this rank's share of the sample positions
+        (``skipping``: as the loop reads them, with the unreadable items replaced and named)."""
         dataset, probabilities = self.datasets()
         batch = self.config.train.batch_size
         total_positions = self.config.train.steps * self.world * batch
         base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
-        sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
-        return self._data_loader(sampler, seed_offset=3 + self.rank)
+        self.sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
+        return self._data_loader(self.sampler, seed_offset=3 + self.rank, skipping=skipping)
+
+    def step_samples(self, step: int) -> list[str]:
+        """The frames and instances this rank draws at ``step`` (for fault messages)."""
+        dataset, _ = self.datasets()
+        return [dataset.item_name(self.sampler.base.index_at(p)) for p in self.sampler.positions(step)]
+
+    def _reporting_skips(self, loader):
+        for batch, skipped in loader:
+            self.report_skipped(skipped)
+            yield batch
+
+    def report_skipped(self, skipped: list[str]) -> None:
+        """Count and name the training samples that could not be read (replaced by the next item)."""
+        self.skipped_samples += len(skipped)
+        for name in skipped:
+            log.warning("step %d: skipped an unreadable sample, %s (%d skipped so far)", self.step + 1, name,
+                        self.skipped_samples)
 
     # ------------------------------------------------------------------ one step
     def train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
@@ -352,7 +345,7 @@ class Trainer:
                                      seed=self.config.seed, start=first)
         loader = self._data_loader(sampler, seed_offset=4)
         generator = torch.Generator().manual_seed(self.config.seed + 5)
-        recompute_batch_norm(self.model, loader, self.device, generator)
+        recompute_batch_norm(self.model, self._reporting_skips(loader), self.device, generator)
         log.info("BatchNorm statistics recomputed over %d batches", num_batches)
 
     # ------------------------------------------------------------------ hooks and the loop
@@ -420,6 +413,33 @@ class Trainer:
             self.run_folder.release()
             self.run_folder = None
 
+    def _loop(self) -> None:
+        start, start_step = time.perf_counter(), self.step
+        self.data_time, tic = 0.0, time.perf_counter()
+        iterator = iter(self.loader(skipping=True))
+        try:
+            for batch, skipped in iterator:
+                self.data_time += time.perf_counter() - tic
+                self.report_skipped(skipped)
+                for hook in self.hooks:
+                    hook.before_step()
+                self.last_values, _ = self.train_step(batch)
+                elapsed = max(time.perf_counter() - start, 1e-9)
+                self.samples_per_s = (self.step - start_step) * self.config.train.batch_size * self.world / elapsed
+                self.data_fraction = self.data_time / elapsed
+                for hook in self.hooks:
+                    hook.after_step()
+                self.run_log.check()  # a train.log that can no longer be written ends the run here
+                if self.stop_requested:
+                    break
+                tic = time.perf_counter()
+        except RuntimeError as error:  # a killed DataLoader worker: one line, and how to resume
+            fault = worker_death(error, iterator, self.step, start_step, self.step_samples,
+                                 latest_checkpoint(self.out_dir) if self.is_main else None)
+            if fault is None:
+                raise
+            raise fault from None
+
     def run(self) -> dict:
         """Train from the current step to ``train.steps`` (or until a stop request), running the hooks."""
         try:
@@ -433,25 +453,18 @@ class Trainer:
         try:
             for hook in self.hooks:
                 hook.before_train()
-            start, start_step = time.perf_counter(), self.step
-            self.data_time, tic = 0.0, time.perf_counter()
-            for batch in self.loader():
-                self.data_time += time.perf_counter() - tic
-                for hook in self.hooks:
-                    hook.before_step()
-                self.last_values, _ = self.train_step(batch)
-                elapsed = max(time.perf_counter() - start, 1e-9)
-                self.samples_per_s = (self.step - start_step) * self.config.train.batch_size * self.world / elapsed
-                self.data_fraction = self.data_time / elapsed
-                for hook in self.hooks:
-                    hook.after_step()
-                if self.stop_requested:
-                    break
-                tic = time.perf_counter()
+            self._loop()
+            self.run_log.check()
         finally:
+            failures = []
             for hook in self.hooks:
-                hook.after_train()
+                try:
+                    hook.after_train()
+                except Exception as error:  # every hook closes its files, even after another failed
+                    failures.append(error)
             self._release_out_dir()
+            if failures and sys.exc_info()[1] is None:
+                raise failures[0]
         return {"step": self.step, "skipped_steps": self.skipped_steps, "last": self.last_values,
                 "interrupted": self._stop_signal is not None}
 
