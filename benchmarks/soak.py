@@ -122,7 +122,7 @@ def analyse(run: dict, warmup: float) -> dict:
 
 
 def _prepare_data(work: Path, train_frames: int, test_frames: int) -> Path:
-    from hspose.data.prepare import prepare
+    from hspose.prepare import prepare
     from hspose.synth import generate_dataset
 
     root = work / "data"
