@@ -47,9 +47,10 @@ class EncoderFeatures(NamedTuple):
     global_feature: Tensor  # (B, 512) max of f4 over points
 
     def parts(self) -> list:
-        """The 1280 channels as SplitLinear parts in the official order: f0, f1 per point, f2, f3
-        upsampled through ``upsample1``, f4 through ``upsample2`` (never copied to N points)."""
-        return [self.f0, self.f1, Upsampled(self.f2, self.upsample1), Upsampled(self.f3, self.upsample1),
+        """The 1280 channels as SplitLinear parts in the official order, one part per resolution:
+        [f0, f1] per point, [f2, f3] upsampled through ``upsample1``, f4 through ``upsample2``
+        (never copied to N points). Each level's features are joined once here, for every head."""
+        return [torch.cat([self.f0, self.f1], dim=-1), Upsampled(torch.cat([self.f2, self.f3], dim=-1), self.upsample1),
                 Upsampled(self.f4, self.upsample2)]
 
     def per_point(self) -> Tensor:
@@ -105,7 +106,8 @@ class HSEncoder(nn.Module):
 
     def part_channels(self) -> tuple[int, ...]:
         """Channels of :meth:`EncoderFeatures.parts`, in order."""
-        return self.channels
+        c0, c1, c2, c3, c4 = self.channels
+        return c0 + c1, c2 + c3, c4
 
     def level_sizes(self, num_points: int) -> tuple[int, int, int]:
         n1 = num_points // self.pool1.rate

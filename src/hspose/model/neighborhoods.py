@@ -71,7 +71,8 @@ class Neighborhoods:
             width = max(self.position_widths[level], k)
             with torch.no_grad():
                 self._position[level] = knn_indices(points, width)  # no_grad: no detach needed
-        return self._position[level][..., :k]
+        cached = self._position[level]
+        return cached if cached.shape[-1] == k else cached[..., :k]
 
     def features(self, tag: str, features: Tensor, k: int) -> Tensor:
         """(B, M, k) nearest other points in feature space (RF-F), or the index injected under ``tag``."""

@@ -23,6 +23,7 @@ run the code a GPU runs (with :func:`hspose.ops.native.disabled` for the PyTorch
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 from collections.abc import Iterator
 
@@ -72,8 +73,12 @@ def temporary_bytes(device: torch.device) -> int:
 
     CUDA: a quarter of the free memory at the call (the rest is left to the activations the
     backward keeps and to the allocator's fragmentation), at least 64 MiB. CPU, other devices and
-    ``torch.compile``: :data:`CPU_TEMPORARY_BYTES`.
+    ``torch.compile``: :data:`CPU_TEMPORARY_BYTES`. ``$HSPOSE_TEMPORARY_BYTES``, when set, is the
+    budget on every device.
     """
+    override = os.environ.get("HSPOSE_TEMPORARY_BYTES")
+    if override:
+        return max(1, int(override))
     if device.type == "cuda" and not torch.compiler.is_compiling():
         free, _ = torch.cuda.mem_get_info(device)
         return max(MIN_TEMPORARY_BYTES, free // 4)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.ops import native
+from hspose.ops import accelerator, native
 from hspose.ops.knn import knn_gather
 from hspose.ops.sparse_max import flat_rows, gather_max
 
@@ -65,7 +65,8 @@ def graph_max_pool(points: Tensor, features: Tensor, neighbors: Tensor, keep: Te
     Returns:
         (points[:, keep] (B, N', 3), pooled features (B, N', C)).
     """
-    keep = keep.to(points.device, non_blocking=True)  # a host keep-set reaches the device without a sync
+    if keep.device != points.device:
+        keep = keep.to(points.device, non_blocking=True)  # a host keep-set reaches the device without a sync
     return points[:, keep], neighborhood_max(features, neighbors[:, keep])
 
 
@@ -93,6 +94,9 @@ def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
     if torch.compiler.is_exporting():
         batch = torch.arange(b, device=features.device).unsqueeze(1)
         return features[batch, nearest]
+    if accelerator.is_accelerated(features):
+        # One gather per cloud row, no flattened index: three operators where the CPU form takes seven.
+        return features.gather(1, nearest.unsqueeze(-1).expand(-1, -1, c))
     flat = flat_rows(nearest, m)
     rows = features.reshape(b * m, c)
     if torch.is_grad_enabled() and features.requires_grad:

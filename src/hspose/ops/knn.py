@@ -88,12 +88,12 @@ def _reranked(x: Tensor, y: Tensor | None, k: int, exclude_self: bool) -> Tensor
     count = min(k + RERANK_EXTRA, m - int(exclude_self))
     with torch.autocast(x.device.type, enabled=False):  # a bfloat16 expansion would rank nothing
         x = x if x.dtype == torch.float32 else x.float()
-        xx = (x * x).sum(-1).unsqueeze(-1)  # (B, N, 1)
+        xx = (x * x).sum(-1, keepdim=True)  # (B, N, 1)
         if y is None:
             y, yy = x, xx.transpose(1, 2)
         else:
             y = y if y.dtype == torch.float32 else y.float()
-            yy = (y * y).sum(-1).unsqueeze(1)  # (B, 1, M)
+            yy = (y * y).sum(-1, keepdim=True).transpose(1, 2)  # (B, 1, M)
         distance = torch.baddbmm(xx + yy, x, y.transpose(1, 2), alpha=-2.0)
     if exclude_self:
         distance.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
