@@ -1,6 +1,6 @@
 """One D0 training step and one inference forward with every host synchronisation an error.
 
-    python benchmarks/sync_check.py [--device cuda|cpu] [--batch 16] [--points 1028] [--dtype float32|bfloat16]
+    python benchmarks/sync_check.py [--device cuda|cpu] [--batch 16] [--points 1028] [--dtypes float32 bfloat16]
 
 On CUDA the step runs under ``torch.cuda.set_sync_debug_mode("error")``, which raises at any
 call that synchronises the stream with the host. On CPU it runs the same Python code as a GPU
@@ -45,11 +45,10 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--points", type=int, default=1028)
     parser.add_argument("--preset", default="D0")
-    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    parser.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     model, criterion, batch = build(args.preset, args.batch, args.points, device)
-    step = make_step("hspose", model, criterion, batch, getattr(torch, args.dtype))
     # No Generator on the device: the keep-sets come from a CPU generator and reach the device
     # without blocking.
     points, category = batch.points[:1], batch.category[:1]
@@ -59,22 +58,22 @@ def main(argv=None) -> int:
         with torch.inference_mode():
             return model(points, category, generator=torch.Generator().manual_seed(0))
 
-    rules = (contextlib.nullcontext() if device.type == "cuda"
-             else contextlib.ExitStack())
-    if device.type != "cuda":
-        rules.enter_context(native.disabled())
-        rules.enter_context(accelerator.emulated())
     failures = 0
-    with rules:
-        step(), infer()  # warm-up, outside the check
-        for name, call in (("training step", step), ("inference forward (batch 1)", infer)):
-            try:
-                with sync_errors(device):
-                    call()
-                print(f"{name}: no host synchronisation ({device}, {args.preset}, {args.dtype})")
-            except (HostSyncError, RuntimeError) as error:
-                failures += 1
-                print(f"{name}: SYNC: {error}")
+    with contextlib.ExitStack() as rules:
+        if device.type != "cuda":
+            rules.enter_context(native.disabled())
+            rules.enter_context(accelerator.emulated())
+        for dtype in args.dtypes:
+            step = make_step("hspose", model, criterion, batch, getattr(torch, dtype))
+            step(), infer()  # warm-up, outside the check
+            for name, call in (("training step", step), ("inference forward (batch 1)", infer)):
+                try:
+                    with sync_errors(device):
+                        call()
+                    print(f"{name}: no host synchronisation ({device}, {args.preset}, {dtype})")
+                except (HostSyncError, RuntimeError) as error:
+                    failures += 1
+                    print(f"{name}: SYNC ({dtype}): {error}")
     return 1 if failures else 0
 
 

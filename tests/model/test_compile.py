@@ -1,6 +1,14 @@
 """The training step and the inference forward of the GPU path compile whole: ``torch.compile``
 with ``fullgraph=True`` (any graph break is an error) and the inductor backend, on CPU under the
-accelerator rules with the native kernels off, giving the eager results."""
+accelerator rules with the native kernels off, giving the eager results.
+
+Compiling the whole network takes minutes on two cores (inductor generates and builds C++ for
+every fused kernel; tracing the training step with its criterion and backward is the longest), so
+these run when ``HSPOSE_COMPILE_TESTS=1`` is set, and on a GPU in ``benchmarks/gpu_check.sh``
+(``benchmarks/gpu_modes.py``, compiled mode).
+"""
+
+import os
 
 import pytest
 import torch
@@ -8,7 +16,9 @@ from pytorch_path import gpu_path, tiny_model, training_batch
 
 from hspose.losses.criterion import HSPoseCriterion
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(os.environ.get("HSPOSE_COMPILE_TESTS") != "1",
+                                 reason="compiling the network takes minutes: set HSPOSE_COMPILE_TESTS=1")]
 
 # Fixed keep-sets: a compiled (or CUDA-graph captured) forward takes them as inputs, as a traced
 # graph takes every random draw.

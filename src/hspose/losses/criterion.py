@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from functools import cached_property
 
 from torch import Tensor
 
@@ -26,6 +25,26 @@ from hspose.losses.geometry import geometric_point_loss
 from hspose.structures import PoseOutput, PoseSample
 
 __all__ = ["LossWeights", "HSPoseCriterion", "OFFICIAL_LOSS_NAMES", "TERM_NAMES", "TERMS", "Term", "TermInputs"]
+
+
+class cached_property:  # noqa: N801  (the functools name, same use)
+    """``functools.cached_property`` without its lock: before Python 3.12 that one takes an RLock
+    on every first read, which ``torch.compile`` cannot trace (a graph break in the criterion)."""
+
+    def __init__(self, function):
+        self.function = function
+        self.name = function.__name__
+        self.__doc__ = function.__doc__
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, instance, owner=None):
+        if instance is None:
+            return self
+        value = instance.__dict__[self.name] = self.function(instance)
+        return value
+
 
 @dataclass(frozen=True)
 class LossWeights:
