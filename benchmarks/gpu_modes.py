@@ -205,15 +205,20 @@ def main(argv=None) -> int:
                 row = dict(batch=args.train_batch, dtype=dtype_name,
                            hspose_steps_per_s=1 / median_seconds(ours, device, max(3, args.rounds // 4)),
                            hspose_launches=launches(ours, device))
+                text = ""
                 if official is not None:
                     theirs = official_step(official[0], batch, dtype, device)
-                    row["official_steps_per_s"] = 1 / median_seconds(theirs, device, max(3, args.rounds // 4))
-                    row["official_launches"] = launches(theirs, device)
+                    try:
+                        row["official_steps_per_s"] = 1 / median_seconds(theirs, device, max(3, args.rounds // 4))
+                        row["official_launches"] = launches(theirs, device)
+                        text = (f"; official {row['official_steps_per_s']:.2f} steps/s, "
+                                f"{row['official_launches']} {unit}")
+                    except RuntimeError as error:  # its loss code mixes dtypes under autocast (torch.cross)
+                        row["official_error"] = str(error)
+                        text = f"; official step fails: {error}"
                 result["training"].append(row)
                 print(f"training batch {args.train_batch} {dtype_name}: hspose {row['hspose_steps_per_s']:.2f} "
-                      f"steps/s, {row['hspose_launches']} {unit}"
-                      + ("" if official is None else f"; official {row['official_steps_per_s']:.2f} steps/s, "
-                         f"{row['official_launches']} {unit}"))
+                      f"steps/s, {row['hspose_launches']} {unit}{text}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0

@@ -88,3 +88,41 @@ def test_training_gradients_on_gpu_match_cpu():
     for name, grad in grads[0].items():
         scale = float(grad.abs().max())
         torch.testing.assert_close(grads[1][name], grad, rtol=0, atol=1e-12 + 1e-8 * scale, msg=name)
+
+
+def test_float32_ranking_on_gpu_matches_the_cpu_rules_of_the_gpu_path():
+    from hspose.ops import accelerator, native
+    from hspose.ops.knn import knn_indices, nearest_index
+
+    torch.backends.cuda.matmul.allow_tf32 = False
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(4, 1028, 3, generator=g) * 0.05
+    features = torch.relu(torch.randn(4, 1028, 64, generator=g))
+    with native.disabled():
+        with accelerator.emulated():
+            expected = [knn_indices(points, 10), knn_indices(features, 10), nearest_index(points, points[:, ::4])]
+        float64 = [knn_indices(points, 10), knn_indices(features, 10), nearest_index(points, points[:, ::4])]
+    gpu = [knn_indices(points.cuda(), 10), knn_indices(features.cuda(), 10),
+           nearest_index(points.cuda(), points[:, ::4].contiguous().cuda())]
+    for ours, emulated, reference in zip(gpu, expected, float64):
+        assert torch.equal(ours.cpu(), emulated)
+        assert torch.equal(ours.cpu(), reference)  # untied clouds: no near-ties to differ at
+
+
+def test_inference_is_captured_as_a_cuda_graph_without_host_syncs():
+    model = HSPose(HSPoseConfig.preset("D0")).cuda().eval()
+    points = (torch.randn(2, 1028, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.8])).cuda()
+    category = torch.tensor([0, 5]).cuda()
+    keep = {"pool1_keep": torch.randperm(1028)[:257].cuda(), "pool2_keep": torch.randperm(257)[:64].cuda()}
+    with torch.no_grad():
+        eager = model(points, category, neighbors=keep).rotation
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            model(points, category, neighbors=keep)
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            captured = model(points, category, neighbors=keep).rotation
+        graph.replay()
+    torch.testing.assert_close(captured, eager, rtol=0, atol=1e-5)
