@@ -194,6 +194,8 @@ def main(argv=None):
                         help="also time the official call with autograd on (its own row)")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
     parser.add_argument("--json", help="also write the results here")
+    parser.add_argument("--op-count", action="store_true",
+                        help="only print top-level operator counts (benchmarks/op_count.py) and exit")
     parser.add_argument("--probe-memory", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--impl", default="hspose", choices=IMPLEMENTATIONS, help=argparse.SUPPRESS)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -208,6 +210,11 @@ def main(argv=None):
             check_checkout(args.official_repo)
         except (FileNotFoundError, ValueError) as error:
             parser.error(str(error))
+    if args.op_count:
+        from op_count import print_op_counts
+
+        return print_op_counts(args.presets, train_batch=0, infer_batches=args.batches,
+                               official_repo=args.official_repo)
     if args.probe_memory:
         return probe_memory(args)
     if args.worker:

@@ -267,6 +267,8 @@ def main(argv=None):
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurements")
     parser.add_argument("--loader-data", default=None, help="prepared synthetic root: also time the DataLoader")
     parser.add_argument("--json", help="also write the results here")
+    parser.add_argument("--op-count", action="store_true",
+                        help="only print top-level operator counts (benchmarks/op_count.py) and exit")
     parser.add_argument("--probe-memory", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--impl", default="hspose", choices=IMPLEMENTATIONS, help=argparse.SUPPRESS)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -279,6 +281,11 @@ def main(argv=None):
             check_checkout(args.official_repo)
         except (FileNotFoundError, ValueError) as error:
             parser.error(str(error))
+    if args.op_count:
+        from op_count import print_op_counts
+
+        return print_op_counts(args.presets, train_batch=args.batch, infer_batches=(),
+                               official_repo=args.official_repo)
     if args.probe_memory:
         return probe_memory(args)
     if args.worker:

@@ -44,11 +44,11 @@ PY
 
 step test_cuda 75 "$PYTHON" -m pytest tests/test_cuda.py -q -p no:cacheprovider
 step train_fp32 70 "$PYTHON" benchmarks/bench_train.py --device cuda --presets D0 --batch 16 --rounds 5 \
-    --dtype float32 --json "$OUT/train_fp32.json"
+    --dtype float32 ${OFFICIAL_REPO:+--official-repo "$OFFICIAL_REPO"} --json "$OUT/train_fp32.json"
 step train_bf16 70 "$PYTHON" benchmarks/bench_train.py --device cuda --presets D0 --batch 16 --rounds 5 \
-    --dtype bfloat16 --json "$OUT/train_bf16.json"
+    --dtype bfloat16 ${OFFICIAL_REPO:+--official-repo "$OFFICIAL_REPO"} --json "$OUT/train_bf16.json"
 step inference 70 "$PYTHON" benchmarks/bench_inference.py --device cuda --presets D0 --batches 1 32 --rounds 5 \
-    --json "$OUT/inference.json"
+    ${OFFICIAL_REPO:+--official-repo "$OFFICIAL_REPO"} --json "$OUT/inference.json"
 # Eager, compiled and CUDA-graph-replayed inference at batch 1 and 32; training steps/s in fp32 and
 # bf16 against the official code's step (OFFICIAL_REPO: a checkout of it); kernels per call.
 step gpu_modes 140 "$PYTHON" benchmarks/gpu_modes.py --device cuda --preset D0 --batches 1 32 --train-batch 16 \

@@ -158,6 +158,15 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def print_op_counts(presets, train_batch: int = 16, infer_batches=(1, 32), num_points: int = 1028,
+                    path: str = "accelerator", official_repo: str | None = None, top: int = 0) -> int:
+    """Print the count table (for bench_train.py / bench_inference.py ``--op-count``); returns 0."""
+    print(f"torch {torch.__version__}, CPU, top-level ATen operators (torch.profiler), one call after a warm-up")
+    for preset in presets:
+        print(format_rows(count_rows(preset, train_batch, infer_batches, num_points, path, official_repo, top)))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--presets", nargs="+", default=["D0"])
@@ -170,11 +179,8 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, CPU, top-level ATen operators (torch.profiler), one call after a warm-up")
-    for preset in args.presets:
-        print(format_rows(count_rows(preset, args.train_batch, args.infer_batches, args.points, args.path,
-                                     args.official_repo, args.top)))
-    return 0
+    return print_op_counts(args.presets, args.train_batch, args.infer_batches, args.points, args.path,
+                           args.official_repo, args.top)
 
 
 if __name__ == "__main__":

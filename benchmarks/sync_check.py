@@ -19,10 +19,13 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_train import build, make_step  # noqa: E402
+from bench_train import synthetic_batch  # noqa: E402
+from gpu_modes import hspose_step  # noqa: E402
 
+from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.ops import accelerator, native  # noqa: E402
 from hspose.ops.audit import HostSyncError, forbid_host_syncs  # noqa: E402
+from hspose.structures import PoseSample  # noqa: E402
 
 
 @contextlib.contextmanager
@@ -48,7 +51,9 @@ def main(argv=None) -> int:
     parser.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     args = parser.parse_args(argv)
     device = torch.device(args.device)
-    model, criterion, batch = build(args.preset, args.batch, args.points, device)
+    torch.manual_seed(0)
+    model = HSPose(HSPoseConfig.preset(args.preset)).to(device)
+    batch = PoseSample(*(t.to(device) for t in synthetic_batch(args.batch, args.points)))
     # No Generator on the device: the keep-sets come from a CPU generator and reach the device
     # without blocking.
     points, category = batch.points[:1], batch.category[:1]
@@ -64,7 +69,7 @@ def main(argv=None) -> int:
             rules.enter_context(native.disabled())
             rules.enter_context(accelerator.emulated())
         for dtype in args.dtypes:
-            step = make_step("hspose", model, criterion, batch, getattr(torch, dtype))
+            step = hspose_step(model, batch, getattr(torch, dtype), device)
             step(), infer()  # warm-up, outside the check
             for name, call in (("training step", step), ("inference forward (batch 1)", infer)):
                 try:
