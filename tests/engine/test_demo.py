@@ -1,6 +1,7 @@
 """The demo's pieces: the validation split, the learning-curve plot and table, the timed training hooks."""
 
 import json
+import logging
 from types import SimpleNamespace
 
 import pytest
@@ -158,7 +159,7 @@ def test_validate_scores_the_held_out_scenes_and_never_the_test_frames(tmp_path,
 
 
 @pytest.mark.slow  # synth, prepare, train, two evaluations: the whole demo at tiny settings
-def test_the_default_demo_path_writes_every_section_the_readme_shows(tmp_path, capsys, monkeypatch):
+def test_the_default_demo_path_writes_every_section_the_readme_shows(tmp_path, caplog, monkeypatch):
     """``make demo``'s path (synth, prepare, train, evaluate, report) at tiny settings: the report
     and the printed summary hold what the README says the demo shows."""
     calls = []
@@ -169,6 +170,7 @@ def test_the_default_demo_path_writes_every_section_the_readme_shows(tmp_path, c
         return plot(metrics_path, out_path)
 
     monkeypatch.setattr(demo, "plot_training_curve", spy)
+    caplog.set_level(logging.INFO, logger="hspose.demo")
     tiny = {"model.encoder_channels": "[8, 8, 16, 16, 16]", "model.head_hidden": "[16, 8, 8]", "data.num_points": 128,
             "data.workers": 0, "train.steps": 2, "train.batch_size": 2, "train.threads": 1, "train.log_every": 1,
             "train.tensorboard": "false", "train.precise_bn_batches": 1, "eval.curve_every": 1, "eval.curve_samples": 3}
@@ -198,7 +200,8 @@ def test_the_default_demo_path_writes_every_section_the_readme_shows(tmp_path, c
         assert (out / "eval" / name).stat().st_size > 0, name
     assert (out / "eval" / "training_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(list((out / "eval" / "results").glob("results_test_*.pkl"))) == 2
-    printed = capsys.readouterr().out
+    # the closing summary is logged (the CLI's console handler shows it)
+    printed = "\n".join(r.getMessage() for r in caplog.records if r.name == "hspose.demo")
     assert "IoU25 IoU (NOCS)" in printed and "IoU25 IoU (box)" in printed and "10cm" in printed
     assert "wall time: synth" in printed and "held-out median errors" in printed
     for path in ("report:", "checkpoint:", "results:"):
