@@ -52,6 +52,7 @@ from speed_common import (  # noqa: E402
     interleaved_worker_medians,
     load_average,
     machine_line,
+    print_baseline_header,
     probe_peak_mb,
     rss_probe,
     serve,
@@ -218,15 +219,8 @@ def main(argv=None):
     print(f"torch {torch.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, "
           f"clouds {args.clouds}, median of {args.rounds} interleaved rounds, each implementation and allocator "
           "in its own process")
-    if args.official_repo is not None:
-        from official_code import OFFICIAL_COMMIT, OFFICIAL_REPOSITORY, official_fingerprint
-
-        print(f"baseline: the official code ({OFFICIAL_REPOSITORY} at {OFFICIAL_COMMIT}, sources "
-              f"{official_fingerprint(args.official_repo)}): network forward + generate_RT under no_grad")
-    else:
-        print("baseline: re-implementation (benchmarks/official_style.py; no --official-repo given) under no_grad")
-    print("GEMM: 4096² float32 torch.mm GFLOP/s, median of the measurements between rounds")
-    columns = "".join(f" | {ALLOCATORS[a]:^42}" for a in args.allocators)
+    columns = print_baseline_header(args.official_repo, "network forward + generate_RT under no_grad",
+                                    " under no_grad", args.allocators)
     print(f"{'preset':6} {'batch':>5} {'baseline':30}{columns} | {'GEMM':>5} "
           f"| {'GFLOP/s base/hspose':>19} | {'max Δ own/shared kNN':>20}")
     sub = "".join(f" | {'base s':>8} {'hspose s':>8} {'ratio':>7} {'base MB':>7} {'ours MB':>7}"

@@ -59,6 +59,7 @@ from speed_common import (  # noqa: E402
     interleaved_worker_medians,
     load_average,
     machine_line,
+    print_baseline_header,
     probe_peak_mb,
     rss_probe,
     serve,
@@ -299,15 +300,7 @@ def main(argv=None):
     print(machine_line(args.threads, device))
     print(f"torch {torch.__version__}, device {device}, {args.dtype}, batch {args.batch}, clouds {args.clouds}, "
           f"median of {args.rounds} interleaved rounds, each implementation and allocator in its own process")
-    if args.official_repo is not None:
-        from official_code import OFFICIAL_COMMIT, OFFICIAL_REPOSITORY, official_fingerprint
-
-        print(f"baseline: the official code ({OFFICIAL_REPOSITORY} at {OFFICIAL_COMMIT}, sources "
-              f"{official_fingerprint(args.official_repo)}): forward(do_loss=True) + backward")
-    else:
-        print("baseline: re-implementation (benchmarks/official_style.py; no --official-repo given)")
-    print("GEMM: 4096² float32 torch.mm GFLOP/s, median of the measurements between rounds")
-    columns = "".join(f" | {ALLOCATORS[a]:^42}" for a in args.allocators)
+    columns = print_baseline_header(args.official_repo, "forward(do_loss=True) + backward", "", args.allocators)
     print(f"{'preset':6} {'baseline':34}{columns} | {'GEMM':>5} | {'GFLOP/s base/hspose':>19} "
           f"| {'Δloss own/shared':>17} | {'Δgrad own/shared':>17}")
     sub = "".join(f" | {'base s':>8} {'hspose s':>8} {'ratio':>7} {'base MB':>7} {'ours MB':>7}"

@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 __all__ = ["synchronize", "count_flops", "gemm_peak_gflops", "probe_peak_mb", "rss_probe", "cuda_peak_mb",
            "Worker", "serve", "interleaved_worker_medians", "apply_allocator", "ALLOCATORS", "cpu_model",
-           "load_average", "machine_line"]
+           "load_average", "machine_line", "print_baseline_header"]
 
 # Allocator settings every implementation runs under, as columns: glibc's defaults, hspose.allocator.
 ALLOCATORS = {"default": "glibc defaults", "retain": "heap retention"}
@@ -199,3 +199,17 @@ def machine_line(threads: int, device: torch.device) -> str:
     if device.type == "cuda":
         line += f", GPU {torch.cuda.get_device_name(device)}"
     return line
+
+
+def print_baseline_header(official_repo, official_call: str, fallback_note: str, allocators) -> str:
+    """The lines every side-by-side table starts with: which baseline runs, how GEMM is measured, and
+    and returns the allocator settings' column-group header (both implementations run under each)."""
+    if official_repo is not None:
+        from official_code import OFFICIAL_COMMIT, OFFICIAL_REPOSITORY, official_fingerprint
+
+        print(f"baseline: the official code ({OFFICIAL_REPOSITORY} at {OFFICIAL_COMMIT}, sources "
+              f"{official_fingerprint(official_repo)}): {official_call}")
+    else:
+        print(f"baseline: re-implementation (benchmarks/official_style.py; no --official-repo given){fallback_note}")
+    print("GEMM: 4096² float32 torch.mm GFLOP/s, median of the measurements between rounds")
+    return "".join(f" | {ALLOCATORS[a]:^42}" for a in allocators)
