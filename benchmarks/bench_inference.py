@@ -58,9 +58,6 @@ from speed_common import (  # noqa: E402
     serve,
 )
 
-from hspose import HSPose, HSPoseConfig  # noqa: E402
-from hspose.model.convert import convert_official_state_dict  # noqa: E402
-
 # official: the baseline under no_grad; official_autograd: the official evaluation script as shipped.
 IMPLEMENTATIONS = ("official", "hspose", "official_autograd")
 SHARED_SEARCH_LIMIT = 1e-3  # same neighbour sets and keep-sets: only float rounding may differ
@@ -71,20 +68,10 @@ class Pair:
 
     def __init__(self, preset: str, device: torch.device, official_repo=None, need=("official", "hspose")):
         self.preset, self.device, self.official_repo = preset, device, official_repo
-        self.official = None
-        if official_repo is not None:
-            from official_code import load_official, synthetic_official_weights
+        from official_code import load_pair
 
-            weights = synthetic_official_weights(preset)
-            self.model = HSPose(HSPoseConfig.preset(preset))
-            self.model.load_state_dict(convert_official_state_dict(weights))
-            if any(impl.startswith("official") for impl in need):
-                self.official = load_official(official_repo, preset, training=False, device=device)
-                self.official.load_weights(weights)
-                self.official.network.eval()
-        else:
-            torch.manual_seed(0)
-            self.model = HSPose(HSPoseConfig.preset(preset))
+        self.model, self.official = load_pair(official_repo, preset, training=False, device=device,
+                                              with_official=any(impl.startswith("official") for impl in need))
         self.model = self.model.to(device).eval()
 
     @property

@@ -1,4 +1,6 @@
-"""Speed of compute_nocs_map vs a plain per-threshold-loop port of the reference algorithm.
+"""Speed of compute_nocs_map on a REAL275-sized set, and its AP against a plain loop port of the algorithm.
+
+For the speed against the NOCS reference code itself, see bench_nocs_metric.py (needs a checkout).
 
 Builds a seeded REAL275-sized synthetic result set (2,754 frames; about 5 objects per frame;
 rotation error |N(0, 4°)|, translation |N(0, 1.5 cm)|, 5% size noise, arbitrary yaw on
@@ -20,11 +22,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
+import os
 import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from speed_common import cpu_model, load_average
 
 from hspose.evaluation import compute_nocs_map
 from hspose.evaluation.metrics import HSPOSE_DEGREE_THRESHOLDS, HSPOSE_IOU_THRESHOLDS, HSPOSE_SHIFT_THRESHOLDS
@@ -292,7 +295,8 @@ def main() -> None:
     n_gt = sum(len(f["gt_class_ids"]) for f in frames)
     n_pred = sum(len(f["pred_class_ids"]) for f in frames)
     print(f"synthetic set: {len(frames)} frames, {n_gt} GT, {n_pred} predictions (seed {args.seed})")
-    print(f"machine: {platform.processor() or platform.machine()}, numpy {np.__version__}")
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, load average {load_average()}, "
+          f"numpy {np.__version__}")
     thresholds = dict(
         degree_thresholds=HSPOSE_DEGREE_THRESHOLDS,
         shift_thresholds=HSPOSE_SHIFT_THRESHOLDS,
@@ -325,7 +329,8 @@ def main() -> None:
     print(f"timed side by side on {what}:")
     print(f"  slow per-threshold reference: {t_ref:8.2f} s")
     print(f"  compute_nocs_map:             {t_ours:8.3f} s")
-    print(f"  ratio: {t_ref / t_ours:.0f}x faster")
+    print(f"  ratio: {t_ref / t_ours:.0f}x faster than this loop port (not the NOCS reference code: "
+          "bench_nocs_metric.py times that)")
     if n_ref < len(frames):
         est = t_ref * len(frames) / n_ref
         print(
@@ -338,7 +343,7 @@ def main() -> None:
     assert np.allclose(ours.pose_ap, ref_pose, rtol=0, atol=1e-6, equal_nan=True), (
         "pose AP differs from the reference loop"
     )
-    print("  identical AP arrays (atol 1e-6): yes")
+    print("  identical AP arrays to the loop port (atol 1e-6): yes")
 
 
 if __name__ == "__main__":

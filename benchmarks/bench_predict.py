@@ -43,7 +43,6 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from speed_common import count_flops, gemm_peak_gflops, load_average, machine_line  # noqa: E402
 
-from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.export import export_onnx  # noqa: E402
 from hspose.geometry.camera import REAL275  # noqa: E402
 from hspose.inference import PoseEstimator  # noqa: E402
@@ -237,22 +236,13 @@ def main():
     parser.add_argument("--limit-only", action="store_true", help="stop after the frame-against-limits table")
     args = parser.parse_args()
     configure_process(threads=args.threads)  # as `hspose predict` does: heap retention and the thread count
-    torch.manual_seed(0)
-    model = HSPose(HSPoseConfig.preset(args.preset)).eval()
-    args.official = None
-    if args.official_repo:
-        from official_code import load_official, synthetic_official_weights
+    from official_code import load_pair
 
-        from hspose.model.convert import convert_official_state_dict
-
-        try:
-            args.official = load_official(args.official_repo, args.preset, training=False)
-        except (FileNotFoundError, ValueError) as error:
-            parser.error(str(error))
-        weights = synthetic_official_weights(args.preset)
-        args.official.load_weights(weights)
-        args.official.network.eval()
-        model.load_state_dict(convert_official_state_dict(weights))
+    try:
+        model, args.official = load_pair(args.official_repo or None, args.preset, training=False)
+    except (FileNotFoundError, ValueError) as error:
+        parser.error(str(error))
+    model = model.eval()
     depth, masks = box_scene()
     categories = ["bottle", "bowl", "camera", "can", "mug"]
     limit_table(model, depth, masks, categories, args)

@@ -65,7 +65,6 @@ from speed_common import (  # noqa: E402
     serve,
 )
 
-from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.data.augment import Augmenter  # noqa: E402
 from hspose.losses.criterion import HSPoseCriterion  # noqa: E402
 from hspose.model.convert import convert_official_state_dict  # noqa: E402
@@ -109,20 +108,11 @@ class Pair:
     def __init__(self, preset: str, batch: int, clouds: str, root, device: torch.device, dtype: torch.dtype,
                  official_repo=None, need=IMPLEMENTATIONS):
         self.preset, self.device, self.dtype, self.official_repo = preset, device, dtype, official_repo
-        self.official = None
         self.criterion = HSPoseCriterion()
-        if official_repo is not None:
-            from official_code import load_official, official_training_batch, synthetic_official_weights
+        from official_code import load_pair, official_training_batch
 
-            weights = synthetic_official_weights(preset)
-            self.model = HSPose(HSPoseConfig.preset(preset))
-            self.model.load_state_dict(convert_official_state_dict(weights))
-            if any(impl.startswith("official") for impl in need):
-                self.official = load_official(official_repo, preset, training=True, device=device)
-                self.official.load_weights(weights)
-        else:
-            torch.manual_seed(0)  # the same weights in every process
-            self.model = HSPose(HSPoseConfig.preset(preset))
+        self.model, self.official = load_pair(official_repo, preset, training=True, device=device,
+                                              with_official=any(impl.startswith("official") for impl in need))
         self.model = self.model.to(device).train()
         sample = cloud_batch(clouds, batch, root)
         # The size residual is taken against the network's own mean-size table on both sides.

@@ -43,9 +43,13 @@ from pathlib import Path
 
 import torch
 
+if str(Path(__file__).parent) not in sys.path:  # loaded by file path (the tests), not as a script's sibling
+    sys.path.insert(0, str(Path(__file__).parent))
+import checkouts  # noqa: E402
+
 __all__ = ["OFFICIAL_REPOSITORY", "OFFICIAL_COMMIT", "REQUIRED_FILES", "OfficialHSPose", "load_official",
            "check_checkout", "official_fingerprint", "record_keep_sets", "synthetic_official_weights",
-           "symmetry_flags", "official_training_batch", "WEIGHTS_SEED", "record_neighbour_sets"]
+           "symmetry_flags", "official_training_batch", "WEIGHTS_SEED", "record_neighbour_sets", "load_pair"]
 
 OFFICIAL_REPOSITORY = "Lynne-Zheng-Linfang/HS-Pose"
 OFFICIAL_COMMIT = "8bfc2ff"
@@ -74,15 +78,8 @@ def check_checkout(repo) -> Path:
         FileNotFoundError: ``repo`` does not exist or is not a folder.
         ValueError: naming the files of the official repository that ``repo`` lacks.
     """
-    path = Path(repo).expanduser()
-    if not path.is_dir():
-        raise FileNotFoundError(f"--official-repo {str(repo)!r}: no such folder (expected a checkout of "
-                                f"{OFFICIAL_REPOSITORY} at {OFFICIAL_COMMIT})")
-    missing = [name for name in REQUIRED_FILES if not (path / name).is_file()]
-    if missing:
-        raise ValueError(f"--official-repo {str(repo)!r} is not a checkout of {OFFICIAL_REPOSITORY} at "
-                         f"{OFFICIAL_COMMIT}: missing {', '.join(missing)}")
-    return path.resolve()
+    return checkouts.check_checkout(repo, option="--official-repo", repository=OFFICIAL_REPOSITORY,
+                                    commit=OFFICIAL_COMMIT, required=REQUIRED_FILES)
 
 
 def official_fingerprint(repo) -> str:
@@ -303,6 +300,37 @@ def synthetic_official_weights(preset: str, seed: int = WEIGHTS_SEED):
     from official_weights import make_official_state_dict
 
     return make_official_state_dict(_PARITY_CONFIG[key], seed)
+
+
+def load_pair(repo, preset: str, *, training: bool, device="cpu", with_official: bool = True):
+    """(hspose model, official network or None) on the same weights, for a side-by-side benchmark.
+
+    With a checkout at ``repo`` both take :func:`synthetic_official_weights` (hspose through
+    ``convert_official_state_dict``); the official network is built only if ``with_official`` (a
+    worker timing hspose alone needs only the weights) and is put in eval mode unless ``training``.
+    Without ``repo`` (None) the
+    hspose model has the weights of ``torch.manual_seed(0)``, the same in every process, and there
+    is no official network. The hspose model stays on the CPU in its default (train) mode.
+
+    Raises:
+        FileNotFoundError, ValueError: ``repo`` is not a checkout (see :func:`check_checkout`).
+    """
+    from hspose import HSPose, HSPoseConfig
+    from hspose.model.convert import convert_official_state_dict
+
+    if repo is None:
+        torch.manual_seed(0)
+        return HSPose(HSPoseConfig.preset(preset)), None
+    weights = synthetic_official_weights(preset)
+    model = HSPose(HSPoseConfig.preset(preset))
+    model.load_state_dict(convert_official_state_dict(weights))
+    if not with_official:
+        return model, None
+    official = load_official(repo, preset, training=training, device=device)
+    official.load_weights(weights)
+    if not training:
+        official.network.eval()
+    return model, official
 
 
 def symmetry_flags(symmetric: torch.Tensor) -> torch.Tensor:
