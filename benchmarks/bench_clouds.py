@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import torch
@@ -27,28 +28,24 @@ CLOUDS = ("recorded", "depth", "synthetic")
 _PARITY_CASES = ("box_b4", "mixed_b6")
 
 
-def box_batch(batch: int, num_points: int = 1028, seed: int = 0) -> PoseSample:
-    """Box-shaped clouds with exact labels, every category and a symmetric class among them."""
-    g = torch.Generator().manual_seed(seed)
-    q, _ = torch.linalg.qr(torch.randn(batch, 3, 3, generator=g))
-    rotation = q * torch.linalg.det(q).sign().view(-1, 1, 1)
-    size = torch.rand(batch, 3, generator=g) * 0.2 + 0.05
-    translation = torch.tensor([0.0, 0.0, 0.8]) + 0.1 * torch.randn(batch, 3, generator=g)
-    local = (torch.rand(batch, num_points, 3, generator=g) - 0.5) * size.unsqueeze(1)
-    points = local @ rotation.transpose(1, 2) + translation.unsqueeze(1)
-    category = torch.arange(batch) % 6
-    symmetry = torch.zeros(batch, 4)
-    symmetry[category == 0, 0] = 1.0  # bottles: y-rotational symmetry
-    return PoseSample(points, category, rotation, translation, size, size.clone(), symmetry,
-                      local[:, :1024].clone())
-
-
-def _recorded(batch: int, seed: int) -> PoseSample:
-    import sys
-
+def _tests_on_path() -> None:
+    """The recorded cases and the box clouds are shared with the tests: import them from ``tests/``."""
     tests = str(Path(__file__).resolve().parents[1] / "tests")
     if tests not in sys.path:
         sys.path.insert(0, tests)
+
+
+def box_batch(batch: int, num_points: int = 1028, seed: int = 0) -> PoseSample:
+    """Box-shaped clouds with exact labels, every category and a symmetric class among them
+    (``tests/box_clouds.py``, with 1,024 model points)."""
+    _tests_on_path()
+    from box_clouds import box_batch as boxes
+
+    return boxes(batch, num_points, seed, model_points=1024)
+
+
+def _recorded(batch: int, seed: int) -> PoseSample:
+    _tests_on_path()
     from parity_data import load_case
 
     cases = [load_case("hspose_k10", name) for name in _PARITY_CASES]

@@ -327,7 +327,7 @@ def main() -> None:
         else f"a subset of the first {n_ref} frames (the slow loop takes minutes on all)"
     )
     print(f"timed side by side on {what}:")
-    print(f"  slow per-threshold reference: {t_ref:8.2f} s")
+    print(f"  slow loop port:               {t_ref:8.2f} s")
     print(f"  compute_nocs_map:             {t_ours:8.3f} s")
     print(f"  ratio: {t_ref / t_ours:.0f}x faster than this loop port (not the NOCS reference code: "
           "bench_nocs_metric.py times that)")

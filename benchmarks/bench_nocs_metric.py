@@ -13,14 +13,14 @@ per prediction, because the reference drops all-zero rows before matching and ne
 the boxes otherwise. Both metrics run HS-Pose's evaluation call: its thresholds (0..60°, 0..10 cm
 in 0.5 cm steps, IoU i/100), pose matched only on pairs with IoU > 0.1 (``use_matches_for_pose``).
 
-The two run in this one process, interleaved (reference first in even rounds, hspose first in odd
-ones), and the medians of the rounds give the ratio. The reference runs as shipped except that its
-console output (one line per frame) goes to ``os.devnull``, its AP pickles go to a temporary folder
-and, unless ``--figures``, its matplotlib figures are not drawn (hspose's metric draws none; its
-plots are a separate step). Before any ratio is printed, every round's AP arrays of the two must
-agree within ``AP_TOLERANCE`` with NaN in the same places (a class without GT), so that both did
-the same work; the run stops otherwise. tests/evaluation/test_reference_agreement.py checks the
-same agreement on the reference's recorded vectors without a checkout.
+The two run in this one process, interleaved (the reference first in rounds 1, 3, …, hspose first
+in rounds 2, 4, …), and the medians of the rounds give the ratio. The reference runs as shipped
+except that its console output (one line per frame) goes to ``os.devnull``, its AP pickles go to a
+temporary folder and, unless ``--figures``, its matplotlib figures are not drawn (hspose's metric
+draws none; its plots are a separate step). Before any ratio is printed, every round's AP arrays of
+the two must agree within ``AP_TOLERANCE`` with NaN in the same places (a class without GT), so
+that both did the same work; the run stops otherwise. tests/evaluation/test_reference_agreement.py
+checks the same agreement on the reference's recorded vectors without a checkout.
 
 The reference takes about 0.1 s per frame on a 2-core machine, so the default is 300 frames;
 ``--frames 2754`` is the REAL275 test-set size.

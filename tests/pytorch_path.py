@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 
 import torch
+from box_clouds import box_batch
 
 from hspose import HSPose, HSPoseConfig
 from hspose.losses.criterion import HSPoseCriterion
@@ -30,17 +31,7 @@ def tiny_model(preset: str = "D0", **overrides) -> HSPose:
 
 def training_batch(batch: int = 2, num_points: int = 256, seed: int = 0) -> PoseSample:
     """Box-shaped clouds with exact labels; a bottle (y-symmetric) among the categories."""
-    g = torch.Generator().manual_seed(seed)
-    q, _ = torch.linalg.qr(torch.randn(batch, 3, 3, generator=g))
-    rotation = q * torch.linalg.det(q).sign().view(-1, 1, 1)
-    size = torch.rand(batch, 3, generator=g) * 0.2 + 0.05
-    translation = torch.tensor([0.0, 0.0, 0.8]) + 0.1 * torch.randn(batch, 3, generator=g)
-    local = (torch.rand(batch, num_points, 3, generator=g) - 0.5) * size.unsqueeze(1)
-    points = local @ rotation.transpose(1, 2) + translation.unsqueeze(1)
-    category = torch.arange(batch) % 6
-    symmetry = torch.zeros(batch, 4)
-    symmetry[:, 0] = (category == 0).float()
-    return PoseSample(points, category, rotation, translation, size, size.clone(), symmetry, local[:, :64].clone())
+    return box_batch(batch, num_points, seed, model_points=64)
 
 
 def training_step(model: HSPose, batch: PoseSample, criterion: HSPoseCriterion | None = None) -> torch.Tensor:

@@ -55,6 +55,15 @@ def render_boxes(objects=OBJECTS, K=None, height=480, width=640):
     return depth_mm, masks
 
 
+def instance_id_image(masks, ids, background=255):
+    """(H, W) uint8 instance-id image, as a NOCS ``_mask.png`` holds it: ``ids[i]`` where ``masks[i]``."""
+    masks = np.asarray(masks, dtype=bool)
+    image = np.full(masks.shape[1:], background, np.uint8)
+    for mask, instance in zip(masks, ids, strict=True):
+        image[mask] = instance
+    return image
+
+
 def small_model(preset="D0", seed=0):
     torch.manual_seed(seed)
     model = HSPose(HSPoseConfig.preset(preset, **SMALL)).eval()

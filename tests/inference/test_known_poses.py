@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from inference_helpers import render_boxes
+from inference_helpers import instance_id_image, render_boxes
 from PIL import Image
 from pose_oracle import KNOWN_OBJECTS, known_scene, oracle_model, rotation_error_deg
 
@@ -100,9 +100,7 @@ def test_the_oracle_sees_only_the_centred_cloud(oracle, known):
 
 def _write_frame(folder, depth, masks):
     Image.fromarray(depth).save(folder / "0000_depth.png")
-    ids = np.zeros(depth.shape, np.uint8)
-    for i, mask in enumerate(masks):
-        ids[mask] = 10 + i
+    ids = instance_id_image(masks, range(10, 10 + len(masks)), background=0)
     Image.fromarray(ids).save(folder / "0000_mask.png")
     K = REAL275
     (folder / "K.json").write_text(json.dumps({"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy}))

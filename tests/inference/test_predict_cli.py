@@ -3,7 +3,7 @@ import pickle
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, saved_small_model
+from inference_helpers import OBJECTS, instance_id_image, saved_small_model
 from PIL import Image
 
 from hspose.categories import category_id
@@ -20,9 +20,7 @@ def files(tmp_path_factory, scene):
     folder = tmp_path_factory.mktemp("predict")
     model, checkpoint = saved_small_model(folder)
     Image.fromarray(scene["depth"]).save(folder / "0000_depth.png")
-    ids = np.full(scene["depth"].shape, 255, np.uint8)
-    for i, mask in enumerate(scene["masks"]):
-        ids[mask] = 2 * i + 1  # ids 1, 3, 5, 7, 9
+    ids = instance_id_image(scene["masks"], range(1, 2 * len(scene["masks"]), 2))  # ids 1, 3, 5, 7, 9
     Image.fromarray(ids).save(folder / "0000_mask.png")
     Image.fromarray(np.full((*scene["depth"].shape, 3), 90, np.uint8)).save(folder / "0000_color.png")
     (folder / "K.json").write_text(json.dumps({"fx": REAL275.fx, "fy": REAL275.fy, "cx": REAL275.cx,

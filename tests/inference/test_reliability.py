@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, saved_small_model
+from inference_helpers import OBJECTS, instance_id_image, saved_small_model
 from PIL import Image
 
 from hspose.cli import main
@@ -24,10 +24,7 @@ def frame(tmp_path_factory, scene):
     folder = tmp_path_factory.mktemp("reliability")
     model, checkpoint = saved_small_model(folder)
     Image.fromarray(scene["depth"]).save(folder / "depth.png")
-    ids = np.full(scene["depth"].shape, 255, np.uint8)
-    for i, mask in enumerate(scene["masks"]):
-        ids[mask] = i + 1
-    Image.fromarray(ids).save(folder / "mask.png")
+    Image.fromarray(instance_id_image(scene["masks"], range(1, len(scene["masks"]) + 1))).save(folder / "mask.png")
     return folder, checkpoint, model
 
 
