@@ -1,13 +1,10 @@
 """The NOCS reference loader of the metric benchmark: it refuses a non-checkout by name, and stands in
 only for imports that fail, with stand-ins that raise when used."""
 
-import importlib.util
 import sys
-from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).parents[2] / "benchmarks" / "nocs_reference.py"
+from benchmark_scripts import load_benchmark_script
 
 # A checkout's shape: utils.py imports a package that is not installed and the checkout's aligning.py.
 FAKE_UTILS = """
@@ -27,9 +24,7 @@ def use_the_absent_package():
 def nocs_reference(monkeypatch):
     """A fresh copy of the loader; whatever it puts into sys.modules is taken out afterwards."""
     before = set(sys.modules)
-    spec = importlib.util.spec_from_file_location("nocs_reference_under_test", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark_script("nocs_reference")
     # Only a package that is surely absent: real packages stay out of this test's sys.modules.
     monkeypatch.setattr(module, "_PACKAGES", {"hspose_absent_package_for_the_loader_test": ("imported_name",)})
     monkeypatch.setenv("MPLBACKEND", "Agg")

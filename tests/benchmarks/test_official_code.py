@@ -1,19 +1,12 @@
 """The official-code loader of the speed benchmarks refuses a folder that is not a checkout, by name."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
-
-SCRIPT = Path(__file__).parents[2] / "benchmarks" / "official_code.py"
+from benchmark_scripts import load_benchmark_script
 
 
 @pytest.fixture(scope="module")
 def official_code():
-    spec = importlib.util.spec_from_file_location("official_code_under_test", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark_script("official_code")
 
 
 def test_missing_folder_is_named(official_code, tmp_path):

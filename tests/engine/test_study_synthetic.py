@@ -1,21 +1,15 @@
 """The study script's pure parts: the direction table, the row definitions and the generated report."""
 
-import importlib.util
 import json
 import re
-from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).parents[2] / "benchmarks" / "study_synthetic.py"
+from benchmark_scripts import load_benchmark_script
 
 
 @pytest.fixture(scope="module")
 def study():
-    spec = importlib.util.spec_from_file_location("study_synthetic_under_test", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark_script("study_synthetic")
 
 
 @pytest.mark.parametrize("ours,noise,paper,cell", [
