@@ -45,6 +45,7 @@ from nocs_reference import (
     check_checkout,
     load_nocs_reference,
     nocs_fingerprint,
+    stand_ins,
     without_figures,
 )
 from speed_common import cpu_model, load_average
@@ -128,6 +129,7 @@ def main() -> None:
     print(f"baseline: the NOCS reference code ({NOCS_REPOSITORY} at {NOCS_COMMIT}, utils.py "
           f"{nocs_fingerprint(args.nocs_repo)}): compute_degree_cm_mAP, "
           f"{'figures drawn' if args.figures else 'figures not drawn'}, console output to os.devnull")
+    print(f"stand-ins for its imports that failed here (the metric calls none): {', '.join(stand_ins()) or 'none'}")
     print(f"thresholds: HS-Pose's ({len(HSPOSE_DEGREE_THRESHOLDS)} rotation, {len(HSPOSE_SHIFT_THRESHOLDS)} "
           f"translation, {len(HSPOSE_IOU_THRESHOLDS)} IoU; 360° and 100 cm appended), pose on IoU > "
           f"{IOU_POSE_THRESHOLD} matches")

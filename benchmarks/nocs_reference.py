@@ -47,7 +47,7 @@ if str(Path(__file__).parent) not in sys.path:  # loaded by file path (the tests
 import checkouts  # noqa: E402
 
 __all__ = ["NOCS_REPOSITORY", "NOCS_COMMIT", "SYNSET_NAMES", "check_checkout", "nocs_fingerprint",
-           "load_nocs_reference", "without_figures"]
+           "load_nocs_reference", "without_figures", "stand_ins"]
 
 NOCS_REPOSITORY = "hughw19/NOCS_CVPR2019"
 NOCS_COMMIT = "dd58dbf"
@@ -146,6 +146,11 @@ def load_nocs_reference(repo) -> types.ModuleType:
         sys.path.remove(str(path))
     _loaded.update(path=path, module=module)
     return module
+
+
+def stand_ins() -> list[str]:
+    """The modules replaced by a stand-in in this process (the imports that failed here)."""
+    return sorted(name for name, module in sys.modules.items() if isinstance(module, _Refused))
 
 
 class _NoFigure:

@@ -1,7 +1,7 @@
 """Fixtures of the inference tests (helpers in ``inference_helpers``)."""
 
 import pytest
-from inference_helpers import OBJECTS, render_boxes, small_model
+from inference_helpers import CATEGORIES, render_boxes, small_model
 
 from hspose.geometry.camera import REAL275
 
@@ -9,7 +9,7 @@ from hspose.geometry.camera import REAL275
 @pytest.fixture(scope="session")
 def scene():
     depth, masks = render_boxes()
-    return {"depth": depth, "masks": masks, "categories": [o[0] for o in OBJECTS], "K": REAL275.as_matrix()}
+    return {"depth": depth, "masks": masks, "categories": list(CATEGORIES), "K": REAL275.as_matrix()}
 
 
 @pytest.fixture(scope="session")

@@ -28,6 +28,7 @@ OBJECTS = [
     ("can", rotation_about([1, 0, 0.1], 1.8), (-0.05, -0.12, 0.90), (0.07, 0.12, 0.07)),
     ("mug", rotation_about([0.2, 1, 0.5], 0.7), (0.14, -0.13, 0.85), (0.12, 0.09, 0.09)),
 ]
+CATEGORIES = [o[0] for o in OBJECTS]  # the objects' category names, in order
 
 
 def render_boxes(objects=OBJECTS, K=None, height=480, width=640):

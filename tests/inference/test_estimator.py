@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from inference_helpers import OBJECTS, SMALL, small_model
+from inference_helpers import CATEGORIES, OBJECTS, SMALL, small_model
 from PIL import Image
 
 from hspose import HSPoseConfig
@@ -13,8 +13,6 @@ from hspose.checkpoint import official_to_checkpoint, save_checkpoint
 from hspose.data.datasets import EvalDataset
 from hspose.geometry.camera import REAL275
 from hspose.inference import PoseEstimator, frame_generator
-
-CATEGORIES = [o[0] for o in OBJECTS]
 
 
 @pytest.fixture(scope="module")

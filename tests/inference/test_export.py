@@ -3,7 +3,7 @@ import json
 import numpy as np
 import onnx
 import pytest
-from inference_helpers import OBJECTS, small_model
+from inference_helpers import CATEGORIES, OBJECTS, small_model
 
 import hspose.export as export
 from hspose.checkpoint import save_checkpoint
@@ -14,7 +14,6 @@ from hspose.inference import PoseEstimator
 
 pytestmark = pytest.mark.slow  # every test traces an ONNX graph (a minute or more each on 2 cores) or uses one
 
-CATEGORIES = [o[0] for o in OBJECTS]
 
 
 @pytest.fixture(scope="module")

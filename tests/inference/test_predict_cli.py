@@ -3,7 +3,7 @@ import pickle
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, instance_id_image, saved_small_model
+from inference_helpers import CATEGORIES, instance_id_image, saved_small_model
 from PIL import Image
 
 from hspose.categories import category_id
@@ -11,8 +11,6 @@ from hspose.cli import main
 from hspose.geometry.camera import REAL275
 from hspose.geometry.image_boxes import bbox_from_mask
 from hspose.inference import PoseEstimator
-
-CATEGORIES = [o[0] for o in OBJECTS]
 
 
 @pytest.fixture(scope="module")

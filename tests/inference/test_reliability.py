@@ -9,14 +9,12 @@ import sys
 
 import numpy as np
 import pytest
-from inference_helpers import OBJECTS, instance_id_image, saved_small_model
+from inference_helpers import CATEGORIES, instance_id_image, saved_small_model
 from PIL import Image
 
 from hspose.cli import main
 from hspose.data.images import load_depth, load_depth_input
 from hspose.inference import PoseEstimator
-
-CATEGORIES = [o[0] for o in OBJECTS]
 
 
 @pytest.fixture(scope="module")
