@@ -110,12 +110,13 @@ class _Refused(types.ModuleType):
         raise RuntimeError(f"{self.__name__}.{attribute} is a stand-in: the NOCS metric never uses it")
 
 
-def _import_or_stand_in(name: str, names) -> None:
+def _import_or_stand_in(name: str, names) -> bool:
+    """Import ``name`` for real, or register a stand-in for it; True if it got a stand-in."""
     if name in sys.modules:
-        return
+        return False
     try:
         importlib.import_module(name)
-        return
+        return False
     except Exception:  # noqa: BLE001 - any failure (ImportError, a removed API) gets the stand-in
         pass
     sys.modules[name] = _Refused(name, names)
@@ -123,34 +124,40 @@ def _import_or_stand_in(name: str, names) -> None:
     if parent and parent in sys.modules:
         with contextlib.suppress(AttributeError, TypeError):
             setattr(sys.modules[parent], child, sys.modules[name])
+    return True
 
 
 def load_nocs_reference(repo) -> types.ModuleType:
-    """The checkout's ``utils.py`` as a module (imported once per process)."""
+    """The checkout's ``utils.py`` as a module (imported once per process).
+
+    The stand-ins and the checkout's own modules are in ``sys.modules`` only while ``utils.py``
+    imports them (it keeps its references): a library that looks for, say, ``tensorflow`` in
+    ``sys.modules`` (matplotlib does, for its unit conversion) must not find a stand-in there.
+    """
     path = check_checkout(repo)
     if _loaded:
         if _loaded["path"] != path:
             raise ValueError(f"the NOCS code was already imported from {_loaded['path']}; one checkout per process")
         return _loaded["module"]
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files only
-    for name, names in _PACKAGES.items():
-        _import_or_stand_in(name, names)
+    replaced = [name for name, names in _PACKAGES.items() if _import_or_stand_in(name, names)]
     sys.path.insert(0, str(path))
     try:
-        for name, names in _CHECKOUT_MODULES.items():
-            _import_or_stand_in(name, names)
+        replaced += [name for name, names in _CHECKOUT_MODULES.items() if _import_or_stand_in(name, names)]
         spec = importlib.util.spec_from_file_location("nocs_reference_utils", path / "utils.py")
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     finally:
         sys.path.remove(str(path))
-    _loaded.update(path=path, module=module)
+        for name in [*replaced, *_CHECKOUT_MODULES]:
+            sys.modules.pop(name, None)
+    _loaded.update(path=path, module=module, stand_ins=sorted(replaced))
     return module
 
 
 def stand_ins() -> list[str]:
-    """The modules replaced by a stand-in in this process (the imports that failed here)."""
-    return sorted(name for name, module in sys.modules.items() if isinstance(module, _Refused))
+    """The imports of the loaded reference that got a stand-in (those that failed here)."""
+    return list(_loaded.get("stand_ins", ()))
 
 
 class _NoFigure:

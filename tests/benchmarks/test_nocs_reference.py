@@ -56,11 +56,13 @@ def test_failing_imports_get_stand_ins_that_raise_when_used(nocs_reference, tmp_
     with pytest.raises(RuntimeError, match="hspose_absent_package_for_the_loader_test.anything is a stand-in"):
         module.use_the_absent_package()
     with pytest.raises(RuntimeError, match="hspose_absent_package_for_the_loader_test is a stand-in"):
-        sys.modules["hspose_absent_package_for_the_loader_test"].imported_name()
+        module.absent.imported_name()
     with pytest.raises(RuntimeError, match="aligning is a stand-in"):
         module.estimateSimilarityTransform(None, None)
     assert {"hspose_absent_package_for_the_loader_test", "aligning", "ICP"} <= set(nocs_reference.stand_ins())
     assert "numpy" not in nocs_reference.stand_ins()
+    # Other libraries never see a stand-in: they are in sys.modules only while utils.py imports.
+    assert not {"hspose_absent_package_for_the_loader_test", "aligning", "ICP"} & set(sys.modules)
     assert str(tmp_path) not in sys.path  # the checkout's folder is on the path only while it loads
     assert nocs_reference.load_nocs_reference(tmp_path) is module
     with pytest.raises(ValueError, match="already imported"):
