@@ -17,6 +17,10 @@ on the crop, this estimator on the mask: a frame with an object the two rules ju
 draws differently after it). All objects of a frame share one forward
 (and, as in the official batched evaluation, one pair of keep-sets).
 
+``precision="bf16"`` (:meth:`PoseEstimator.from_checkpoint`, :meth:`PoseEstimator.from_model`)
+runs the learned layers' matrix products in bfloat16 (:mod:`hspose.precision`); the neighbour
+search, pooling and the pose assembly stay float32/float64, and the poses come out as in float32.
+
 The same estimator runs an exported ONNX graph (:meth:`PoseEstimator.from_onnx`, see
 :mod:`hspose.export`); the keep-sets are then graph inputs drawn by the same code.
 """
@@ -36,6 +40,7 @@ from hspose.categories import CATEGORY_NAMES, category_ids
 from hspose.data.preprocess import NUM_POINTS, check_depth, frame_object_points
 from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 from hspose.ops.graph import random_subsample
+from hspose.precision import check_precision, matrix_products, warn_if_emulated
 from hspose.process import torch_threads
 from hspose.seeding import frame_generator
 from hspose.structures import ObjectPose
@@ -219,22 +224,27 @@ def _assemble(outputs, kept, category, scores, skipped: list) -> tuple[list[Obje
 
 
 class _TorchBackend:
-    def __init__(self, model, device, threads: int | None = None):
+    def __init__(self, model, device, threads: int | None = None, precision: str = "float32"):
         self.model = model
         self.threads = threads
         self.device = torch.device(device)
+        self.precision = check_precision(precision)
+        if self.precision == "bf16":
+            warn_if_emulated(self.device)
         self.pool_rate = model.config.pool_rate
         self.min_points = model.encoder.min_points()
         self.num_points = None  # any N the model accepts
 
     def __call__(self, points, category, keep1, keep2):
-        with torch_threads(self.threads), torch.inference_mode():
+        with torch_threads(self.threads), torch.inference_mode(), matrix_products(self.precision):
             out = self.model(torch.from_numpy(points).to(self.device), torch.from_numpy(category).to(self.device),
                              neighbors={"pool1_keep": keep1, "pool2_keep": keep2})
             return tuple(t.float().cpu().numpy() for t in (out.rotation, out.translation, out.size))
 
 
 class _OnnxBackend:
+    precision = "float32"
+
     def __init__(self, path, threads: int | None):
         from hspose.extras import require
 
@@ -278,29 +288,40 @@ class PoseEstimator:
         self.min_points = int(min_points)
         self.last_timings: dict[str, float] = {}
 
+    @property
+    def precision(self) -> str:
+        """``"float32"`` or ``"bf16"``: the precision of the network's learned products (an ONNX graph: float32)."""
+        return self.backend.precision
+
     @classmethod
     def from_checkpoint(cls, path, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
                         threads: int | None = None, min_points: int = MIN_POINTS,
-                        max_depth: float = MAX_DEPTH) -> PoseEstimator:
+                        max_depth: float = MAX_DEPTH, *, precision: str = "float32") -> PoseEstimator:
         """An hspose checkpoint, or an official HS-Pose / GPV-Pose ``model.pth`` (converted on load).
 
         ``threads``: torch's thread count during each forward, the caller's count restored after it
         (:func:`hspose.process.torch_threads`); ``None`` runs with the process's count.
+        ``precision``: ``"float32"`` (the default), or ``"bf16"``: the learned layers' matrix
+        products in bfloat16, the neighbour search, pooling and pose assembly as in float32
+        (:mod:`hspose.precision`); on a device without native bfloat16 products it logs one
+        warning and runs, slower than float32.
         """
         from hspose.checkpoint import load_model
 
+        check_precision(precision)  # before the load: a typo costs no checkpoint read
         return cls.from_model(load_model(path, device), device, num_points, seed, min_points, max_depth,
-                              threads=threads)
+                              threads=threads, precision=precision)
 
     @classmethod
     def from_model(cls, model, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
                    min_points: int = MIN_POINTS, max_depth: float = MAX_DEPTH, *,
-                   threads: int | None = None) -> PoseEstimator:
+                   threads: int | None = None, precision: str = "float32") -> PoseEstimator:
         """Wrap an in-memory :class:`~hspose.model.hspose.HSPose` (put in eval mode on ``device``).
 
-        ``threads`` as in :meth:`from_checkpoint`.
+        ``threads`` and ``precision`` as in :meth:`from_checkpoint`.
         """
-        return cls(_TorchBackend(model.to(device).eval(), device, threads), num_points, seed, min_points, max_depth)
+        backend = _TorchBackend(model.to(device).eval(), device, threads, precision)
+        return cls(backend, num_points, seed, min_points, max_depth)
 
     @classmethod
     def from_onnx(cls, path, seed: int = 0, threads: int | None = None, min_points: int = MIN_POINTS,

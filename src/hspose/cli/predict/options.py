@@ -44,6 +44,10 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed of point sampling and pooling (default 0)")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: the library default)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--precision", default="float32", choices=("float32", "bf16"),
+                        help="the network's learned products: float32 (default) or bf16 (bfloat16 products, "
+                             "faster on CPUs with avx512_bf16/amx_bf16 and on recent GPUs; neighbour search "
+                             "and pose assembly stay float32/float64)")
 
 
 def intrinsics(value):
@@ -95,7 +99,8 @@ def build_estimator(args):
         from hspose.process import configure_process
 
         configure_process(threads=args.threads)  # the command's whole run: detector, preprocessing, network
-    return PoseEstimator.from_checkpoint(checkpoint, device=args.device, seed=args.seed, max_depth=max_depth)
+    return PoseEstimator.from_checkpoint(checkpoint, device=args.device, seed=args.seed, max_depth=max_depth,
+                                         precision=args.precision)
 
 
 def build_detector(args):
@@ -134,6 +139,9 @@ def check_values(args) -> None:
         raise ValueError(f"--depth-scale must be positive, got {args.depth_scale}")
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames must be at least 1, got {args.max_frames}")
+    if args.precision != "float32" and args.checkpoint.lower().endswith(".onnx"):
+        raise ValueError(f"--precision {args.precision} applies to PyTorch checkpoints; an exported .onnx graph "
+                         f"runs in float32 ({args.checkpoint})")
 
 
 def check_out(args, lines: bool) -> None:
