@@ -28,6 +28,7 @@ Weights are random (latency does not depend on them).
 """
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -41,7 +42,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from speed_common import count_flops, gemm_peak_gflops, load_average, machine_line  # noqa: E402
+from speed_common import count_flops, gemm_peak_gflops, load_average, machine_line, product_seconds  # noqa: E402
 
 from hspose.export import export_onnx  # noqa: E402
 from hspose.geometry.camera import REAL275  # noqa: E402
@@ -145,6 +146,7 @@ class _CapturingBackend:
     def __init__(self, inner):
         self.inner = inner
         self.pool_rate, self.min_points, self.num_points = inner.pool_rate, inner.min_points, inner.num_points
+        self.precision = inner.precision
         self.points = self.category = None
 
     def __call__(self, points, category, keep1, keep2):
@@ -152,8 +154,47 @@ class _CapturingBackend:
         return self.inner(points, category, keep1, keep2)
 
 
+class _AutocastBackend:
+    """The float32 backend under ``torch.autocast(bfloat16)``: the alternative to precision="bf16"
+    that hspose does not use (measured here so that the choice stays checked)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.pool_rate, self.min_points, self.num_points = inner.pool_rate, inner.min_points, inner.num_points
+        self.precision = "autocast"
+
+    def __call__(self, points, category, keep1, keep2):
+        with torch.autocast(self.inner.device.type, dtype=torch.bfloat16):
+            return self.inner(points, category, keep1, keep2)
+
+
+# The machine of the reduced-precision target: a CPU whose float32 GEMM peak (the 4096² torch.mm
+# measured here) is 300 GFLOP/s.
+TARGET_PEAK_GFLOPS = 300.0
+
+
+def projected_ms(frame_ms: float, products_ms: float, peak_gflops: float) -> tuple[float, float]:
+    """The frame on a CPU of TARGET_PEAK_GFLOPS float32 GEMM peak, under two stated assumptions.
+
+    ``scale`` = this machine's float32 peak / the target's. The matrix products (timed per operator
+    in the frame) run at the same fraction of the peak there as here, and bfloat16 products keep
+    the bfloat16 / float32 speed ratio measured here, so they take ``products_ms · scale``. For the
+    rest of the frame (preprocessing, the native neighbour and max kernels, copies, Python):
+
+    - "products scale": it takes as long as here (a CPU faster only at matrix products: the lower
+      end of the frame rate);
+    - "all scales": it is faster by the same factor (a CPU faster at everything in proportion to its
+      GEMM peak, e.g. this one when not shared: the upper end).
+
+    Returns (ms, ms) of the two readings.
+    """
+    scale = peak_gflops / TARGET_PEAK_GFLOPS
+    return products_ms * scale + (frame_ms - products_ms), frame_ms * scale
+
+
 def limit_table(model, depth, masks, categories, args) -> dict:
-    """The frame, the official network alone on its clouds, the FLOPs and the GEMM bound (module docstring)."""
+    """The frame, the official network alone on its clouds, the FLOPs and the GEMM bound (module
+    docstring); then the frame at precision "bf16" and its projection (:func:`projected_ms`)."""
     estimator = PoseEstimator.from_model(model)
     capture = _CapturingBackend(estimator.backend)
     estimator.backend = capture
@@ -162,7 +203,13 @@ def limit_table(model, depth, masks, categories, args) -> dict:
     points, category = torch.from_numpy(capture.points), torch.from_numpy(capture.category).long()
     with torch.inference_mode():
         flops = {"hspose": count_flops(lambda: model(points, category, generator=torch.Generator().manual_seed(0)))}
-    calls = {"frame": lambda: estimator.estimate(depth, "real275", masks, categories)}
+    reduced = PoseEstimator.from_model(model, precision="bf16")
+    autocast = PoseEstimator.from_model(model)
+    autocast.backend = _AutocastBackend(autocast.backend)
+    estimators = {"frame": estimator, "frame bf16": reduced, "frame autocast": autocast}
+    calls = {name: functools.partial(e.estimate, depth, "real275", masks, categories) for name, e in estimators.items()}
+    for name in ("frame bf16", "frame autocast"):
+        estimators[name].warmup(batch_size=len(categories))
     if args.official_repo:
         from official_code import symmetry_flags
 
@@ -176,15 +223,20 @@ def limit_table(model, depth, masks, categories, args) -> dict:
         flops["official"] = count_flops(official)
         calls["official network"] = official
     times = {name: [] for name in calls}
-    peaks = []
+    peaks, peaks_bf16 = [], []
+    cpu = torch.device("cpu")
     for _ in range(args.repeats):
         for name, call in calls.items():
             tic = time.perf_counter()
             call()
             times[name].append(time.perf_counter() - tic)
-        peaks.append(gemm_peak_gflops(torch.device("cpu")))
+        peaks.append(gemm_peak_gflops(cpu))
+        peaks_bf16.append(gemm_peak_gflops(cpu, dtype=torch.bfloat16))
     ms = {name: 1000 * statistics.median(values) for name, values in times.items()}
-    peak = statistics.median(peaks)
+    peak, peak_bf16 = statistics.median(peaks), statistics.median(peaks_bf16)
+    # One more frame of each precision with every matrix product timed where it runs.
+    products = {name: {dtype: 1000 * seconds for dtype, seconds in product_seconds(calls[name], cpu).items()}
+                for name in ("frame", "frame bf16")}
     bound_ms = 1000 * flops["hspose"] / (peak * 1e9)
     print(machine_line(args.threads, torch.device("cpu")))
     print(f"preset {args.preset}, 5 objects (fixed masks), 640x480, {args.threads} threads, median of "
@@ -202,9 +254,43 @@ def limit_table(model, depth, masks, categories, args) -> dict:
         print(f"{'official network FLOPs (matrix products)':<44}{flops['official'] / 1e9:10.2f} GFLOP")
     print(f"{'GEMM-bound time (hspose FLOPs / GEMM peak)':<44}{bound_ms:10.1f} ms   "
           f"(frame / GEMM bound: {ms['frame'] / bound_ms:.2f}x)")
+    reduced_row = precision_table(ms, products, peak, peak_bf16, official_ms)
     print(f"load average at the end: {load_average()}")
     return dict(frame_ms=ms["frame"], official_network_ms=official_ms, hspose_flops=flops["hspose"],
-                official_flops=flops.get("official"), gemm_peak_gflops=peak, gemm_bound_ms=bound_ms)
+                official_flops=flops.get("official"), gemm_peak_gflops=peak, gemm_bound_ms=bound_ms, **reduced_row)
+
+
+def precision_table(ms: dict, products: dict, peak: float, peak_bf16: float, official_ms: float | None) -> dict:
+    """The bf16 rows beside the float32 frame, and both projected to TARGET_PEAK_GFLOPS."""
+    print(f"\nprecision \"bf16\" (the learned layers' products in bfloat16; neighbour search, pooling and "
+          f"pose assembly as in float32), same rounds; bfloat16 GEMM peak {peak_bf16:.0f} GFLOP/s (4096² "
+          f"bfloat16 torch.mm, median between rounds: {peak_bf16 / peak:.2f}x the float32 peak)")
+    print(f"{'':<34}{'frame ms':>10}{'frames/s':>10}{'learned ms':>12}{'float64 ms':>12}{'rest ms':>9}"
+          f"{'@300: products scale':>22}{'@300: all scales':>18}")
+    out = {"gemm_peak_bf16_gflops": peak_bf16}
+    for name, label in (("frame", "float32 (default)"), ("frame bf16", "bf16"),
+                        ("frame autocast", "torch.autocast(bfloat16), not used")):
+        frame = ms[name]
+        row = f"{label:<34}{frame:10.1f}{1000 / frame:10.2f}"
+        if name in products:
+            learned = sum(v for dtype, v in products[name].items() if dtype != torch.float64)
+            search = products[name].get(torch.float64, 0.0)
+            low, high = projected_ms(frame, learned + search, peak)
+            row += (f"{learned:12.1f}{search:12.1f}{frame - learned - search:9.1f}"
+                    f"{1000 / low:15.2f} fps{1000 / high:11.2f} fps")
+            out[name.replace(" ", "_") + "_projected_fps"] = (1000 / low, 1000 / high)
+        print(row)
+    ratios = (f"bf16 frame / float32 frame: {ms['frame bf16'] / ms['frame']:.2f}  (autocast: "
+              f"{ms['frame autocast'] / ms['frame']:.2f})")
+    if official_ms:
+        ratios += f"; official network alone / bf16 frame: {official_ms / ms['frame bf16']:.2f}x"
+    print(ratios)
+    print(f"learned / float64: time in the learned layers' products / in the neighbour search's float64 products, "
+          f"each timed per operator in one more frame; @300: frames/s projected to a CPU with a "
+          f"{TARGET_PEAK_GFLOPS:.0f} GFLOP/s float32 GEMM peak (bench_predict.projected_ms: the products scale with "
+          f"the peak, the rest stays as here / scales too)")
+    out.update(frame_bf16_ms=ms["frame bf16"], frame_autocast_ms=ms["frame autocast"])
+    return out
 
 
 def runtime_table(model, depth, masks, categories, args):

@@ -23,11 +23,12 @@ import time
 from collections.abc import Callable
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-__all__ = ["synchronize", "count_flops", "gemm_peak_gflops", "probe_peak_mb", "rss_probe", "cuda_peak_mb",
-           "Worker", "serve", "interleaved_worker_medians", "apply_allocator", "ALLOCATORS", "cpu_model",
-           "load_average", "machine_line", "print_baseline_header"]
+__all__ = ["synchronize", "count_flops", "product_seconds", "gemm_peak_gflops", "probe_peak_mb", "rss_probe",
+           "cuda_peak_mb", "Worker", "serve", "interleaved_worker_medians", "apply_allocator", "ALLOCATORS",
+           "cpu_model", "load_average", "machine_line", "print_baseline_header"]
 
 # Allocator settings every implementation runs under, as columns: glibc's defaults, hspose.allocator.
 ALLOCATORS = {"default": "glibc defaults", "retain": "heap retention"}
@@ -47,10 +48,49 @@ def count_flops(fn: Callable[[], object]) -> int:
     return counter.get_total_flops()
 
 
-def gemm_peak_gflops(device: torch.device, size: int = 4096, repeats: int = 3) -> float:
-    """GFLOP/s of a large float32 ``torch.mm`` at the current thread count (the machine's GEMM peak)."""
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
+class _ProductTimer(TorchDispatchMode):
+    """Wall seconds of each matrix-product operator, summed per dtype of its operands."""
+
+    # The index of the first matrix operand. ``linear`` reaches a dispatch mode whole (its mm/addmm
+    # run below it), the others as themselves.
+    PRODUCTS = {"mm": 0, "bmm": 0, "addmm": 1, "baddbmm": 1, "linear": 0}
+
+    def __init__(self, device: torch.device):
+        super().__init__()
+        self.device = device
+        self.seconds: dict[torch.dtype, float] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        first = self.PRODUCTS.get(func.overloadpacket.__name__)
+        if first is None:
+            return func(*args, **(kwargs or {}))
+        synchronize(self.device)
+        start = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        synchronize(self.device)
+        dtype = args[first].dtype
+        self.seconds[dtype] = self.seconds.get(dtype, 0.0) + time.perf_counter() - start
+        return out
+
+
+def product_seconds(fn: Callable[[], object], device: torch.device) -> dict[torch.dtype, float]:
+    """Seconds that one call of ``fn`` spends inside linear / mm / addmm / bmm / baddbmm, per operand dtype.
+
+    Each operator is timed where it runs (a Python hook around it, so the call as a whole runs
+    slower than untimed; only the products' own times are meant).
+    """
+    timer = _ProductTimer(device)
+    with timer:
+        fn()
+    return timer.seconds
+
+
+def gemm_peak_gflops(device: torch.device, size: int = 4096, repeats: int = 3,
+                     dtype: torch.dtype = torch.float32) -> float:
+    """GFLOP/s of a large ``torch.mm`` of ``dtype`` (float32: the machine's GEMM peak) at the current
+    thread count."""
+    a = torch.randn(size, size, device=device).to(dtype)
+    b = torch.randn(size, size, device=device).to(dtype)
     torch.mm(a, b)
     synchronize(device)
     best = float("inf")

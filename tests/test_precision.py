@@ -109,7 +109,7 @@ class _BatchedProductsToo(precision._Bfloat16Products):
 
 
 class _ProductLog(TorchDispatchMode):
-    """FLOPs of mm / addmm / bmm / baddbmm per dtype."""
+    """FLOPs of linear / mm / addmm / bmm / baddbmm per dtype of the first operand."""
 
     def __init__(self):
         super().__init__()
@@ -119,12 +119,16 @@ class _ProductLog(TorchDispatchMode):
         out = func(*args, **(kwargs or {}))
         packet = func.overloadpacket
         if packet in (torch.ops.aten.mm, torch.ops.aten.bmm):
-            a, b = args[0], args[1]
+            a, columns = args[0], args[1].shape[-1]
         elif packet in (torch.ops.aten.addmm, torch.ops.aten.baddbmm):
-            a, b = args[1], args[2]
+            a, columns = args[1], args[2].shape[-1]
+        elif packet is torch.ops.aten.linear:  # reaches a dispatch mode whole, its product below it
+            a, columns = args[0], args[1].shape[0]
+        elif packet is torch.ops.aten.matmul:  # so does ``@`` (the rotation assembly's)
+            a, columns = args[0], args[1].shape[-1]
         else:
             return out
-        flops = 2 * a.numel() * b.shape[-1]
+        flops = 2 * a.numel() * columns
         self.flops[a.dtype] = self.flops.get(a.dtype, 0) + flops
         return out
 
@@ -145,10 +149,13 @@ def test_the_networks_learned_products_all_run_in_bfloat16(preset):
     baseline = _network_flops(matrix_products("float32"), preset)
     reduced = _network_flops(matrix_products("bf16"), preset)
     assert torch.bfloat16 not in baseline and baseline[torch.float32] > 0
-    # What stays float32 is the 3x3 rotation assembly: far below 1 % of the products.
-    assert reduced.get(torch.float32, 0) < 0.01 * baseline[torch.float32]
-    assert reduced[torch.bfloat16] > 0.99 * baseline[torch.float32]
-    assert reduced.get(torch.float64) == baseline.get(torch.float64)  # the neighbour search's products
+    # What stays float32 is the rotation assembly's 3x3 products: there, and far below 1 %.
+    assert 0 < reduced[torch.float32] < 0.01 * baseline[torch.float32]
+    assert reduced[torch.bfloat16] + reduced[torch.float32] == baseline[torch.float32]
+    # The feature-space neighbour search's float64 products (D0's RF-F; A0 searches positions only,
+    # in the native kernel, which forms its distances itself).
+    assert reduced.get(torch.float64, 0) == baseline.get(torch.float64, 0)
+    assert (baseline.get(torch.float64, 0) > 0) == (preset == "D0")
 
 
 def test_emulated_devices_warn_once(monkeypatch, caplog):
