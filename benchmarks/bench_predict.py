@@ -13,7 +13,15 @@ allocator setting: the estimator's heap retention), interleaved, medians; the FL
 products of each network on those clouds; and the GEMM-bound time (hspose's network FLOPs over the
 GEMM peak, a 4096² float32 ``torch.mm`` measured between rounds). With ``--official-repo`` both
 networks load the same weights (the parity recipe's official state dict, converted for hspose).
-``--limit-only`` stops after that table.
+Beside it, in the same interleaved rounds, the frame at ``precision="bf16"`` (the learned layers'
+products in bfloat16, :mod:`hspose.precision`) and, for comparison only, the float32 frame under
+``torch.autocast(bfloat16)`` (not what hspose runs); the bfloat16 GEMM peak (a 4096² bfloat16
+``torch.mm``, measured between rounds as the float32 one); in one more frame of each precision,
+the time inside the matrix products, timed per operator (the learned layers' products, and the
+float64 products of the neighbour search); and each frame projected to a CPU with a 300 GFLOP/s
+float32 GEMM peak under the two assumptions :func:`projected_ms` states (the products scale with
+the peak and the rest stays as here; everything scales with the peak), in frames/s.
+``--limit-only`` stops after these tables.
 
 Parts: preprocessing (checks, crops, back-projection, sampling), network (the forward, pose
 assembly included, as it is inside both graphs) and assembly (outputs → ObjectPose list).

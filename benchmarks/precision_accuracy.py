@@ -3,7 +3,7 @@
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/precision_accuracy.py \\
         --checkpoint runs/demo/train/checkpoints/step_0001900.pt --data runs/demo/data \\
         [--config configs/synthetic_demo.yaml] [--split real_test] [--detections DIR | --gt-masks] \\
-        [--max-frames N] [--json FILE]
+        [--seeds 3] [--max-frames N] [--json FILE]
 
 Both runs are ``hspose evaluate``'s own (:func:`hspose.engine.evaluate.evaluate_model`): the same
 frames, the same detections (by default the demo's, ``DATA/segmentation_results``), the same
@@ -13,10 +13,13 @@ runs its network in. The configuration is ``--config`` (default the demo's recip
 ``configs/synthetic_demo.yaml``: its evaluation seed, points per object and mean sizes) with
 ``data.root`` set to ``--data``.
 
-Prints both AP tables (NOCS IoU and true box IoU, AP × 100), the difference bf16 − float32 of
-every metric on the mean row and per category, the largest difference on the mean row and on any
-row, and whether the mean row stays within 1 AP point (the reduced-precision target), plus each
-run's network time per frame. ``--json`` writes all of it.
+Prints both AP tables at the first seed (NOCS IoU and true box IoU, AP × 100) and the difference
+bf16 − float32 of every metric on the mean row and per category. The sampled points and pooling
+keep-sets follow the evaluation seed, and on a small test split one object crossing a threshold
+moves a per-category AP by several points, so it repeats both runs at ``--seeds`` consecutive
+seeds (default 3): the largest difference at each seed, the differences averaged over the seeds
+(what bf16 itself changes), and, for scale, how far float32 alone moves between seeds. The target
+line (the mean row within 1 AP point on every metric) reads the seed average. ``--json`` writes all.
 """
 
 import argparse
@@ -41,6 +44,7 @@ from hspose.process import configure_process  # noqa: E402
 REPOSITORY = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPOSITORY / "configs" / "synthetic_demo.yaml"
 PRECISIONS = ("float32", "bf16")
+KINDS = ("nocs", "box")
 TARGET_AP_POINTS = 1.0
 
 
@@ -83,9 +87,14 @@ def main():
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seeds", type=int, default=3,
+                        help="evaluation seeds from the config's (default 3): both precisions at each; the "
+                             "differences averaged over them, and float32's own moves between them for scale")
     parser.add_argument("--json", default=None, help="write the tables and differences here")
     args = parser.parse_args()
     data = Path(args.data)
+    if args.seeds < 1:
+        parser.error("--seeds must be at least 1")
     if not data.is_dir():
         parser.error(f"--data: not a folder: {data}")
     detections = None if args.gt_masks else Path(args.detections) if args.detections else data / "segmentation_results"
@@ -102,35 +111,59 @@ def main():
           f"{'ground-truth masks' if detections is None else f'detections {detections}'}; config {args.config} "
           f"(evaluation seed {config.eval.seed}, {config.data.num_points} points); device {device}, "
           f"{torch.get_num_threads()} threads; native bfloat16 products: {native_bfloat16(device)}")
-    runs = {}
+    seeds = [config.eval.seed + extra for extra in range(args.seeds)]
+    runs, summaries = {}, {}
+    for seed in seeds:
+        for precision in PRECISIONS:
+            start = time.perf_counter()
+            with matrix_products(precision):
+                result = evaluate_model(model, config, split=args.split, detections=detections, seed=seed,
+                                        max_frames=args.max_frames, progress=sys.stderr.isatty())
+            runs[precision, seed] = dict(result, wall_s=time.perf_counter() - start)
+            summaries[precision, seed] = {"nocs": result["metrics"].summary(), "box": result["box_metrics"].summary()}
+    first = seeds[0]
     for precision in PRECISIONS:
-        start = time.perf_counter()
-        with matrix_products(precision):
-            result = evaluate_model(model, config, split=args.split, detections=detections,
-                                    max_frames=args.max_frames, progress=sys.stderr.isatty())
-        runs[precision] = dict(result, wall_s=time.perf_counter() - start)
-    for precision, result in runs.items():
+        result = runs[precision, first]
         speed = result["speed"]
-        print(f"\n{precision}: {speed['frames']} frames, {speed['objects']} objects; network "
+        print(f"\n{precision}, evaluation seed {first}: {speed['frames']} frames, {speed['objects']} objects; network "
               f"{speed['network_ms_per_frame']:.1f} ms per frame (median), run {result['wall_s']:.0f} s")
         print(format_table(result["metrics"], result["box_metrics"]))
-    summaries = {p: {"nocs": r["metrics"].summary(), "box": r["box_metrics"].summary()} for p, r in runs.items()}
-    differences = {kind: _differences(summaries["float32"][kind], summaries["bf16"][kind]) for kind in ("nocs", "box")}
-    print("\n" + _difference_table(differences))
-    mean_value, mean_where = _largest(differences, ("mean",))
-    any_value, any_where = _largest(differences, ("mean", *CATEGORY_NAMES))
-    within = mean_value <= TARGET_AP_POINTS
-    print(f"\nlargest |bf16 − float32| on the mean row: {mean_value:.2f} AP points ({mean_where}); "
-          f"on any row: {any_value:.2f} ({any_where})")
-    print(f"mean row within {TARGET_AP_POINTS:g} AP point on every metric: {'yes' if within else 'no'}")
+    per_seed = {seed: {kind: _differences(summaries["float32", seed][kind], summaries["bf16", seed][kind])
+                       for kind in KINDS} for seed in seeds}
+    print(f"\nevaluation seed {first}:\n" + _difference_table(per_seed[first]))
+    report = {"checkpoint": args.checkpoint, "data": str(data), "split": args.split, "config": args.config,
+              "detections": None if detections is None else str(detections), "seeds": seeds,
+              "summaries": {f"{p} {seed}": v for (p, seed), v in summaries.items()},
+              "differences_ap_points": {str(seed): d for seed, d in per_seed.items()},
+              "speed": {f"{p} {seed}": r["speed"] for (p, seed), r in runs.items()}}
+    print()
+    for seed in seeds:
+        mean_value, mean_where = _largest(per_seed[seed], ("mean",))
+        any_value, any_where = _largest(per_seed[seed], ("mean", *CATEGORY_NAMES))
+        print(f"seed {seed}: largest |bf16 − float32| on the mean row {mean_value:.2f} AP points ({mean_where}); "
+              f"on any row {any_value:.2f} ({any_where})")
+        report.setdefault("largest", {})[str(seed)] = {"mean_row": [mean_value, mean_where],
+                                                       "any_row": [any_value, any_where]}
+    if len(seeds) > 1:
+        # The signed difference averaged over seeds: what bf16 changes beyond the sampling of one run.
+        averaged = {kind: {row: {key: sum(per_seed[seed][kind][row][key] for seed in seeds) / len(seeds)
+                                 for key in per_seed[first][kind][row]} for row in per_seed[first][kind]}
+                    for kind in KINDS}
+        print(f"\nmean over the {len(seeds)} seeds of bf16 − float32:\n" + _difference_table(averaged))
+        value, where = _largest(averaged, ("mean",))
+        print(f"largest on the mean row, averaged over seeds: {value:.2f} AP points ({where})")
+        moved = [_largest({kind: _differences(summaries["float32", first][kind], summaries["float32", seed][kind])
+                           for kind in KINDS}, ("mean",)) for seed in seeds[1:]]
+        print("for scale, float32 at the other seeds against seed " + f"{first} (other sampled points and keep-sets, "
+              "same network): largest on the mean row " + ", ".join(f"{v:.2f} ({w})" for v, w in moved))
+        report.update(averaged_differences=averaged, largest_averaged_mean_row=[value, where],
+                      float32_seed_moves=[list(m) for m in moved])
+    else:
+        value, where = _largest(per_seed[first], ("mean",))
+    print(f"mean row within {TARGET_AP_POINTS:g} AP point on every metric"
+          f"{' (averaged over seeds)' if len(seeds) > 1 else ''}: {'yes' if value <= TARGET_AP_POINTS else 'no'}")
     if args.json:
-        atomic_write_json(args.json, {
-            "checkpoint": args.checkpoint, "data": str(data), "split": args.split,
-            "detections": None if detections is None else str(detections), "config": args.config,
-            "summaries": summaries, "differences_ap_points": differences,
-            "largest_mean_row": [mean_value, mean_where], "largest_any_row": [any_value, any_where],
-            "speed": {p: r["speed"] for p, r in runs.items()}}, indent=2, ensure_ascii=False)
-
+        atomic_write_json(args.json, report, indent=2, ensure_ascii=False)
 
 if __name__ == "__main__":
     main()

@@ -15,11 +15,11 @@ from hspose.precision import PRECISIONS, check_precision, matrix_products, warn_
 SMALL = dict(encoder_channels=(16, 16, 32, 32, 32), head_hidden=(32, 16, 16))
 
 
-def _operands(seed=0, dtype=torch.float32):
+def _operands(seed=0, dtype=torch.float32, outputs=24):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(64, 40, generator=g, dtype=dtype)
-    w = torch.randn(24, 40, generator=g, dtype=dtype)
-    b = torch.randn(24, generator=g, dtype=dtype)
+    w = torch.randn(outputs, 40, generator=g, dtype=dtype)
+    b = torch.randn(outputs, generator=g, dtype=dtype)
     return x, w, b
 
 
@@ -72,6 +72,26 @@ def test_other_products_and_dtypes_are_left_alone():
         with matrix_products("bf16"):
             got = call()
         assert got.dtype == expected.dtype and torch.equal(got, expected), name
+
+
+@pytest.mark.parametrize("narrow", ["inputs", "outputs"])
+def test_narrow_products_stay_float32(narrow):
+    """Layers on xyz (3 inputs) and the heads' output layers (4 or 6 outputs: the pose itself) are
+    not rounded to bfloat16; one column wider, they are."""
+    def operands(columns):
+        g = torch.Generator().manual_seed(1)
+        shape = (24, columns) if narrow == "inputs" else (columns, 24)
+        w = torch.randn(shape, generator=g)
+        return torch.randn(64, shape[1], generator=g), w, torch.randn(shape[0], generator=g)
+
+    narrow_set, wide_set = operands(precision.NARROW - 1), operands(precision.NARROW)
+    for call in (lambda x, w, b: F.linear(x, w, b), lambda x, w, b: torch.addmm(b, x, w.T)):
+        with matrix_products("bf16"):
+            kept, reduced = call(*narrow_set), call(*wide_set)
+        assert torch.equal(kept, call(*narrow_set))
+        assert not torch.equal(reduced, call(*wide_set))
+    assert precision.NARROW <= min(HSPoseConfig().head_hidden + SMALL["head_hidden"] + SMALL["encoder_channels"])
+    assert precision.NARROW > 6  # the widest output layer (translation + size residual)
 
 
 def test_float32_precision_is_the_plain_code_path():
@@ -149,7 +169,8 @@ def test_the_networks_learned_products_all_run_in_bfloat16(preset):
     baseline = _network_flops(matrix_products("float32"), preset)
     reduced = _network_flops(matrix_products("bf16"), preset)
     assert torch.bfloat16 not in baseline and baseline[torch.float32] > 0
-    # What stays float32 is the rotation assembly's 3x3 products: there, and far below 1 %.
+    # What stays float32 is the layers on xyz, the heads' output layers and the rotation
+    # assembly's 3x3 products: there, and far below 1 %.
     assert 0 < reduced[torch.float32] < 0.01 * baseline[torch.float32]
     assert reduced[torch.bfloat16] + reduced[torch.float32] == baseline[torch.float32]
     # The feature-space neighbour search's float64 products (D0's RF-F; A0 searches positions only,

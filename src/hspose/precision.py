@@ -6,7 +6,12 @@ float32: the inputs are rounded to bfloat16, the product accumulates in float32 
 kernel (oneDNN on CPU, cuBLAS on CUDA) and its output is rounded to bfloat16 once, then widened;
 a bias is added in float32. Those products are every ``torch.nn.functional.linear`` and
 ``torch.addmm`` call with float32 operands, which is how ``nn.Linear``, ``SplitLinear``, the
-BatchNorm-folded linears of the heads and the 3D-GC feature transform multiply by their weights.
+BatchNorm-folded linears of the heads and the 3D-GC feature transform multiply by their weights,
+except a product with fewer than :data:`NARROW` columns in its input or its output: the layers on
+raw coordinates (the first STE, 3 × C per point: bfloat16's 8 significant bits would round a
+centred point by up to 0.4 % of its distance from the centroid before anything else sees it)
+and the heads' last layers, whose outputs are the pose itself (axes, confidences, translation and
+size residuals) stay float32, at a negligible cost.
 
 Nothing else changes: the neighbour searches rank in float64 (their products are float64, which
 this never touches), the graph-convolution maxima and the pooling run on float32 features in
@@ -29,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
 
-__all__ = ["PRECISIONS", "check_precision", "bfloat16_flags", "native_bfloat16", "warn_if_emulated",
-           "matrix_products"]
+__all__ = ["PRECISIONS", "NARROW", "check_precision", "bfloat16_flags", "native_bfloat16",
+           "warn_if_emulated", "matrix_products"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +44,9 @@ PRECISIONS = ("float32", "bf16")
 # later Xeons), AMX-BF16 (tile products, Sapphire Rapids), Arm's BF16 extension (``bf16`` in
 # /proc/cpuinfo's Features). Without one of them oneDNN emulates bfloat16 through float32.
 _CPU_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
+# Products with fewer input or output columns stay float32: the layers on xyz (3 inputs) and the
+# heads' output layers (4, 4 and 6 outputs); module docstring. Every hidden layer is wider.
+NARROW = 8
 _warned: set[str] = set()
 
 
@@ -106,13 +114,13 @@ class _Bfloat16Products(TorchFunctionMode):
             x = args[0] if args else kwargs.get("input")
             weight = args[1] if len(args) > 1 else kwargs.get("weight")
             bias = args[2] if len(args) > 2 else kwargs.get("bias")
-            if _float32(x, weight, bias):
+            if _float32(x, weight, bias) and weight.dim() == 2 and min(weight.shape) >= NARROW:
                 product = F.linear(x.to(torch.bfloat16), weight.to(torch.bfloat16))
                 # The bias in float32: add() promotes, widening and summing in one pass.
                 return product.float() if bias is None else torch.add(bias, product)
         elif func is torch.addmm and len(args) == 3 and not kwargs:  # beta = alpha = 1 only
             bias, x, weight = args
-            if _float32(x, weight, bias):
+            if _float32(x, weight, bias) and weight.dim() == 2 and min(weight.shape) >= NARROW:
                 return torch.add(bias, torch.mm(x.to(torch.bfloat16), weight.to(torch.bfloat16)))
         return func(*args, **kwargs)
 
