@@ -16,11 +16,13 @@ networks load the same weights (the parity recipe's official state dict, convert
 Beside it, in the same interleaved rounds, the frame at ``precision="bf16"`` (the learned layers'
 products in bfloat16, :mod:`hspose.precision`) and, for comparison only, the float32 frame under
 ``torch.autocast(bfloat16)`` (not what hspose runs); the bfloat16 GEMM peak (a 4096² bfloat16
-``torch.mm``, measured between rounds as the float32 one); in one more frame of each precision,
-the time inside the matrix products, timed per operator (the learned layers' products, and the
-float64 products of the neighbour search); and each frame projected to a CPU with a 300 GFLOP/s
-float32 GEMM peak under the two assumptions :func:`projected_ms` states (the products scale with
-the peak and the rest stays as here; everything scales with the peak), in frames/s.
+``torch.mm``, measured between rounds as the float32 one); the time inside the matrix products
+(the learned layers' products, and the float64 products of the neighbour search): in each round
+one more frame of each precision has every product timed where it runs, and the median share of
+that frame's time spent in them, times the frame's median, is the figure; and each frame
+projected to a CPU with a 300 GFLOP/s float32 GEMM peak under the two assumptions that
+:func:`projected_ms` states (the products scale with the peak and the rest stays as here;
+everything scales with the peak), in frames/s.
 ``--limit-only`` stops after these tables.
 
 Parts: preprocessing (checks, crops, back-projection, sampling), network (the forward, pose
@@ -233,18 +235,27 @@ def limit_table(model, depth, masks, categories, args) -> dict:
     times = {name: [] for name in calls}
     peaks, peaks_bf16 = [], []
     cpu = torch.device("cpu")
+    # Per round, one more frame of each precision with every matrix product timed where it runs:
+    # the share of that frame's time spent in the products (learned, float64), so that a change of
+    # load between two calls does not enter it.
+    shares = {name: {"learned": [], "float64": []} for name in ("frame", "frame bf16")}
     for _ in range(args.repeats):
         for name, call in calls.items():
             tic = time.perf_counter()
             call()
             times[name].append(time.perf_counter() - tic)
+        for name, share in shares.items():
+            tic = time.perf_counter()
+            seconds = product_seconds(calls[name], cpu)
+            total = time.perf_counter() - tic
+            share["float64"].append(seconds.get(torch.float64, 0.0) / total)
+            share["learned"].append(sum(v for dtype, v in seconds.items() if dtype != torch.float64) / total)
         peaks.append(gemm_peak_gflops(cpu))
         peaks_bf16.append(gemm_peak_gflops(cpu, dtype=torch.bfloat16))
     ms = {name: 1000 * statistics.median(values) for name, values in times.items()}
     peak, peak_bf16 = statistics.median(peaks), statistics.median(peaks_bf16)
-    # One more frame of each precision with every matrix product timed where it runs.
-    products = {name: {dtype: 1000 * seconds for dtype, seconds in product_seconds(calls[name], cpu).items()}
-                for name in ("frame", "frame bf16")}
+    products = {name: {part: statistics.median(values) * ms[name] for part, values in share.items()}
+                for name, share in shares.items()}
     bound_ms = 1000 * flops["hspose"] / (peak * 1e9)
     print(machine_line(args.threads, torch.device("cpu")))
     print(f"preset {args.preset}, 5 objects (fixed masks), 640x480, {args.threads} threads, median of "
@@ -281,8 +292,7 @@ def precision_table(ms: dict, products: dict, peak: float, peak_bf16: float, off
         frame = ms[name]
         row = f"{label:<34}{frame:10.1f}{1000 / frame:10.2f}"
         if name in products:
-            learned = sum(v for dtype, v in products[name].items() if dtype != torch.float64)
-            search = products[name].get(torch.float64, 0.0)
+            learned, search = products[name]["learned"], products[name]["float64"]
             low, high = projected_ms(frame, learned + search, peak)
             row += (f"{learned:12.1f}{search:12.1f}{frame - learned - search:9.1f}"
                     f"{1000 / low:15.2f} fps{1000 / high:11.2f} fps")
@@ -293,8 +303,9 @@ def precision_table(ms: dict, products: dict, peak: float, peak_bf16: float, off
     if official_ms:
         ratios += f"; official network alone / bf16 frame: {official_ms / ms['frame bf16']:.2f}x"
     print(ratios)
-    print(f"learned / float64: time in the learned layers' products / in the neighbour search's float64 products, "
-          f"each timed per operator in one more frame; @300: frames/s projected to a CPU with a "
+    print(f"learned / float64: time in the learned layers' products / in the neighbour search's float64 products: "
+          f"their median share of a frame timed per operator (one per round), times the frame; @300: frames/s "
+          f"projected to a CPU with a "
           f"{TARGET_PEAK_GFLOPS:.0f} GFLOP/s float32 GEMM peak (bench_predict.projected_ms: the products scale with "
           f"the peak, the rest stays as here / scales too)")
     out.update(frame_bf16_ms=ms["frame bf16"], frame_autocast_ms=ms["frame autocast"])
