@@ -6,12 +6,13 @@ float32: the inputs are rounded to bfloat16, the product accumulates in float32 
 kernel (oneDNN on CPU, cuBLAS on CUDA) and its output is rounded to bfloat16 once, then widened;
 a bias is added in float32. Those products are every ``torch.nn.functional.linear`` and
 ``torch.addmm`` call with float32 operands, which is how ``nn.Linear``, ``SplitLinear``, the
-BatchNorm-folded linears of the heads and the 3D-GC feature transform multiply by their weights,
-except a product with fewer than :data:`NARROW` columns in its input or its output: the layers on
-raw coordinates (the first STE, 3 × C per point: bfloat16's 8 significant bits would round a
-centred point by up to 0.4 % of its distance from the centroid before anything else sees it)
-and the heads' last layers, whose outputs are the pose itself (axes, confidences, translation and
-size residuals) stay float32, at a negligible cost.
+BatchNorm-folded linears of the heads and the 3D-GC feature transform multiply by their weights.
+A product with fewer than :data:`NARROW` columns in its input or its output stays float32, at a
+negligible cost: the layers on raw coordinates (the first STE, 3 × C per point; bfloat16's 8
+significant bits would move a centred point by up to 0.4 % of its distance from the centroid
+before anything else sees it; the translation head's xyz part is multiplied in one product with
+the other per-point features, so it is rounded with them) and the heads' last layers, whose
+outputs are the pose itself (axes, confidences, translation and size residuals).
 
 Nothing else changes: the neighbour searches rank in float64 (their products are float64, which
 this never touches), the graph-convolution maxima and the pooling run on float32 features in
@@ -21,8 +22,9 @@ in float32, because those use ``@``/``bmm``/``cross``, never ``linear`` or ``add
 Why not ``torch.autocast``: it returns bfloat16 from each product, so every memory-bound operator
 after it (BatchNorm, ReLU, the graph-convolution maxima, the gathers) runs in bfloat16, off the
 float32 native kernels, and its matrix-product list also covers the rotation assembly's ``@``.
-Measured with ``benchmarks/bench_predict.py`` (docs/performance.md, "Reduced precision"): the
-products alone gave most of the GEMM saving, autocast gave little of it back as frame time.
+``benchmarks/bench_predict.py`` measures both side by side (docs/performance.md, "Reduced
+precision (bf16)"): a D0 frame of 5 objects took 0.51-0.58x its float32 time this way and
+0.56-0.77x under autocast on a 2-core AVX-512 BF16 CPU.
 """
 
 from __future__ import annotations
