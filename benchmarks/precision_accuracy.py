@@ -19,7 +19,10 @@ keep-sets follow the evaluation seed, and on a small test split one object cross
 moves a per-category AP by several points, so it repeats both runs at ``--seeds`` consecutive
 seeds (default 3): the largest difference at each seed, the differences averaged over the seeds
 (what bf16 itself changes), and, for scale, how far float32 alone moves between seeds. The target
-line (the mean row within 1 AP point on every metric) reads the seed average. ``--json`` writes all.
+line (the mean row within 1 AP point on every metric) reads the seed average. Per detection, how
+far bf16 moves the pose (rotation, translation, size) at the first seed, beside what float32 on
+the PyTorch operator path instead of the native kernels (last-bit rounding) moves it. ``--json``
+writes all of it.
 """
 
 import argparse
@@ -30,14 +33,16 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from hspose.categories import CATEGORY_NAMES  # noqa: E402
+from hspose.categories import CATEGORY_NAMES, SYMMETRIC_AT_TEST, from_nocs_class_id  # noqa: E402
 from hspose.checkpoint import load_model  # noqa: E402
 from hspose.config import load_config  # noqa: E402
 from hspose.engine.evaluate import evaluate_model  # noqa: E402
 from hspose.evaluation.report import format_table  # noqa: E402
 from hspose.fileio import atomic_write_json  # noqa: E402
+from hspose.ops import native  # noqa: E402
 from hspose.precision import matrix_products, native_bfloat16  # noqa: E402
 from hspose.process import configure_process  # noqa: E402
 
@@ -73,6 +78,29 @@ def _largest(differences: dict, rows) -> tuple[float, str]:
     found = [(abs(value), f"{kind} {row} {key}") for kind, table in differences.items() for row in rows
              for key, value in table[row].items()]
     return max(found)
+
+
+def pose_changes(frames_a: list[dict], frames_b: list[dict]) -> dict[str, tuple[float, float, float]]:
+    """Per detection, how far run b's pose is from run a's: (median, 95th percentile, largest) of the
+    rotation angle in degrees (the y axis alone for the y-symmetric categories, as the metric scores
+    them), the translation in mm and the largest size component in mm."""
+    angle, shift, size = [], [], []
+    for a, b in zip(frames_a, frames_b, strict=True):
+        for nocs_class, rt_a, rt_b, s_a, s_b in zip(a["pred_class_ids"], a["pred_RTs"], b["pred_RTs"],
+                                                    a["pred_scales"], b["pred_scales"], strict=True):
+            if from_nocs_class_id(int(nocs_class)) in SYMMETRIC_AT_TEST:
+                cosine = rt_a[:3, 1] @ rt_b[:3, 1]
+            else:
+                cosine = (np.trace(rt_a[:3, :3].T @ rt_b[:3, :3]) - 1) / 2
+            angle.append(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+            shift.append(1000 * np.linalg.norm(rt_a[:3, 3] - rt_b[:3, 3]))
+            size.append(1000 * np.abs(np.asarray(s_a) - np.asarray(s_b)).max())
+    return {name: (float(np.median(v)), float(np.percentile(v, 95)), float(np.max(v)))
+            for name, v in (("rotation_deg", angle), ("translation_mm", shift), ("size_mm", size))}
+
+
+def _changes_line(label: str, changes: dict) -> str:
+    return f"{label:<44}" + "".join(f"{changes[k][0]:>9.3f}{changes[k][1]:>9.3f}{changes[k][2]:>9.3f}" for k in changes)
 
 
 def main():
@@ -131,7 +159,19 @@ def main():
     per_seed = {seed: {kind: _differences(summaries["float32", seed][kind], summaries["bf16", seed][kind])
                        for kind in KINDS} for seed in seeds}
     print(f"\nevaluation seed {first}:\n" + _difference_table(per_seed[first]))
-    report = {"checkpoint": args.checkpoint, "data": str(data), "split": args.split, "config": args.config,
+    # For scale: float32 again on the PyTorch operator path instead of the native kernels (which sum
+    # in another order): what last-bit float32 rounding alone changes in the poses.
+    with native.disabled():
+        operator_path = evaluate_model(model, config, split=args.split, detections=detections, seed=first,
+                                       max_frames=args.max_frames)
+    changes = {"bf16": pose_changes(runs["float32", first]["frames"], runs["bf16", first]["frames"]),
+               "float32, operator path": pose_changes(runs["float32", first]["frames"], operator_path["frames"])}
+    print(f"\npose changes against float32 per detection, seed {first}: median, 95th percentile, largest of")
+    print(f"{'':<44}{'rotation (deg)':>27}{'translation (mm)':>27}{'size (mm)':>27}")
+    print(_changes_line("bf16", changes["bf16"]))
+    print(_changes_line("float32, PyTorch operators (for scale)", changes["float32, operator path"]))
+    report = {"checkpoint": args.checkpoint, "pose_changes": changes, "data": str(data), "split": args.split,
+              "config": args.config,
               "detections": None if detections is None else str(detections), "seeds": seeds,
               "summaries": {f"{p} {seed}": v for (p, seed), v in summaries.items()},
               "differences_ap_points": {str(seed): d for seed, d in per_seed.items()},

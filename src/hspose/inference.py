@@ -291,7 +291,7 @@ class PoseEstimator:
     @property
     def precision(self) -> str:
         """``"float32"`` or ``"bf16"``: the precision of the network's learned products (an ONNX graph: float32)."""
-        return self.backend.precision
+        return getattr(self.backend, "precision", "float32")
 
     @classmethod
     def from_checkpoint(cls, path, device: str | torch.device = "cpu", num_points: int = NUM_POINTS, seed: int = 0,
