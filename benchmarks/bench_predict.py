@@ -13,7 +13,7 @@ allocator setting: the estimator's heap retention), interleaved, medians; the FL
 products of each network on those clouds; and the GEMM-bound time (hspose's network FLOPs over the
 GEMM peak, a 4096² float32 ``torch.mm`` measured between rounds). With ``--official-repo`` both
 networks load the same weights (the parity recipe's official state dict, converted for hspose).
-Beside it, in the same interleaved rounds, the frame at ``precision="bf16"`` (the learned layers'
+Beside it, in the same interleaved rounds, the frame at ``precision="bf16"`` (the heads'
 products in bfloat16, :mod:`hspose.precision`) and, for comparison only, the float32 frame under
 ``torch.autocast(bfloat16)`` (not what hspose runs); the bfloat16 GEMM peak (a 4096² bfloat16
 ``torch.mm``, measured between rounds as the float32 one); the time inside the matrix products
@@ -281,7 +281,7 @@ def limit_table(model, depth, masks, categories, args) -> dict:
 
 def precision_table(ms: dict, products: dict, peak: float, peak_bf16: float, official_ms: float | None) -> dict:
     """The bf16 rows beside the float32 frame, and both projected to TARGET_PEAK_GFLOPS."""
-    print(f"\nprecision \"bf16\" (the learned layers' products in bfloat16; neighbour search, pooling and "
+    print(f"\nprecision \"bf16\" (the heads' products in bfloat16; encoder, neighbour search, pooling and "
           f"pose assembly as in float32), same rounds; bfloat16 GEMM peak {peak_bf16:.0f} GFLOP/s (4096² "
           f"bfloat16 torch.mm, median between rounds: {peak_bf16 / peak:.2f}x the float32 peak)")
     print(f"{'':<34}{'frame ms':>10}{'frames/s':>10}{'learned ms':>12}{'float64 ms':>12}{'rest ms':>9}"

@@ -8,7 +8,7 @@
 Both runs are ``hspose evaluate``'s own (:func:`hspose.engine.evaluate.evaluate_model`): the same
 frames, the same detections (by default the demo's, ``DATA/segmentation_results``), the same
 evaluation seed and so the same sampled points and pooling keep-sets; the bf16 run inside
-:func:`hspose.precision.matrix_products` ("bf16"), the context ``PoseEstimator(precision="bf16")``
+:func:`hspose.precision.network_products` ("bf16"), the context ``PoseEstimator(precision="bf16")``
 runs its network in. The configuration is ``--config`` (default the demo's recipe,
 ``configs/synthetic_demo.yaml``: its evaluation seed, points per object and mean sizes) with
 ``data.root`` set to ``--data``.
@@ -43,7 +43,7 @@ from hspose.engine.evaluate import evaluate_model  # noqa: E402
 from hspose.evaluation.report import format_table  # noqa: E402
 from hspose.fileio import atomic_write_json  # noqa: E402
 from hspose.ops import native  # noqa: E402
-from hspose.precision import matrix_products, native_bfloat16  # noqa: E402
+from hspose.precision import native_bfloat16, network_products  # noqa: E402
 from hspose.process import configure_process  # noqa: E402
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -144,7 +144,7 @@ def main():
     for seed in seeds:
         for precision in PRECISIONS:
             start = time.perf_counter()
-            with matrix_products(precision):
+            with network_products(precision, model):
                 result = evaluate_model(model, config, split=args.split, detections=detections, seed=seed,
                                         max_frames=args.max_frames, progress=sys.stderr.isatty())
             runs[precision, seed] = dict(result, wall_s=time.perf_counter() - start)

@@ -10,7 +10,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import hspose.precision as precision
 from hspose.model.hspose import HSPose, HSPoseConfig
 from hspose.ops.knn import knn_indices
-from hspose.precision import PRECISIONS, check_precision, matrix_products, warn_if_emulated
+from hspose.precision import PRECISIONS, check_precision, matrix_products, network_products, warn_if_emulated
 
 SMALL = dict(encoder_channels=(16, 16, 32, 32, 32), head_hidden=(32, 16, 16))
 
@@ -153,13 +153,20 @@ class _ProductLog(TorchDispatchMode):
         return out
 
 
-def _network_flops(context, preset="D0"):
+def _small_network(preset="D0"):
     torch.manual_seed(0)
     model = HSPose(HSPoseConfig.preset(preset, **SMALL)).eval()
     points = torch.rand(2, 256, 3, generator=torch.Generator().manual_seed(1)) * 0.1 + torch.tensor([0, 0, 0.7])
+    return model, points, torch.tensor([1, 5])
+
+
+def _network_flops(context, preset="D0"):
+    model, points, category = _small_network(preset)
+    if callable(context):
+        context = context(model)
     log = _ProductLog()
     with torch.inference_mode(), context, log:
-        model(points, torch.tensor([1, 5]), generator=torch.Generator().manual_seed(2))
+        model(points, category, generator=torch.Generator().manual_seed(2))
     return log.flops
 
 
@@ -177,6 +184,45 @@ def test_the_networks_learned_products_all_run_in_bfloat16(preset):
     # in the native kernel, which forms its distances itself).
     assert reduced.get(torch.float64, 0) == baseline.get(torch.float64, 0)
     assert (baseline.get(torch.float64, 0) > 0) == (preset == "D0")
+
+
+def test_network_products_keep_the_encoder_float32():
+    """network_products: the encoder's features (which pick the RF-F neighbours) bit for bit those
+    of float32, the heads' products in bfloat16, and no hook left on the model afterwards."""
+    model, points, category = _small_network("D0")
+    with torch.inference_mode():
+        expected = model.point_features(points, category, generator=torch.Generator().manual_seed(2))
+        plain = model(points, category, generator=torch.Generator().manual_seed(2))
+        with network_products("bf16", model):
+            features = model.point_features(points, category, generator=torch.Generator().manual_seed(2))
+            reduced = model(points, category, generator=torch.Generator().manual_seed(2))
+        with matrix_products("bf16"):
+            everything = model.point_features(points, category, generator=torch.Generator().manual_seed(2))
+    assert torch.equal(features, expected)
+    assert not torch.equal(everything, expected)  # the plain context would round the encoder too
+    assert not torch.equal(reduced.rotation, plain.rotation)
+    assert not model.encoder._forward_pre_hooks and not model.encoder._forward_hooks
+    baseline = _network_flops(matrix_products("float32"))
+    heads = _network_flops(lambda m: network_products("bf16", m))
+    assert heads[torch.bfloat16] + heads[torch.float32] == baseline[torch.float32]
+    # The heads: 46 % of this small network's products (75 % of full D0's).
+    assert 0.3 * baseline[torch.float32] < heads[torch.bfloat16] < 0.7 * baseline[torch.float32]
+
+
+def test_network_products_resume_after_an_error_in_the_encoder(monkeypatch):
+    model, points, _ = _small_network("D0")
+    x, w, b = _operands(outputs=precision.NARROW)
+    float32 = F.linear(x, w, b)
+
+    def failing(*args, **kwargs):
+        raise RuntimeError("planted")
+
+    monkeypatch.setattr(model.encoder, "forward", failing)
+    with network_products("bf16", model):
+        with pytest.raises(RuntimeError, match="planted"):
+            model.encoder(points)
+        after = F.linear(x, w, b)  # bfloat16 again once the encoder has been left, even by an error
+    assert not torch.equal(after, float32)
 
 
 def test_emulated_devices_warn_once(monkeypatch, caplog):

@@ -18,7 +18,7 @@ draws differently after it). All objects of a frame share one forward
 (and, as in the official batched evaluation, one pair of keep-sets).
 
 ``precision="bf16"`` (:meth:`PoseEstimator.from_checkpoint`, :meth:`PoseEstimator.from_model`)
-runs the learned layers' matrix products in bfloat16 (:mod:`hspose.precision`); the neighbour
+runs the heads' matrix products in bfloat16 (:mod:`hspose.precision`); the encoder, the neighbour
 search, pooling and the pose assembly stay float32/float64, and the poses come out as in float32.
 
 The same estimator runs an exported ONNX graph (:meth:`PoseEstimator.from_onnx`, see
@@ -40,7 +40,7 @@ from hspose.categories import CATEGORY_NAMES, category_ids
 from hspose.data.preprocess import NUM_POINTS, check_depth, frame_object_points
 from hspose.geometry.camera import CAMERA25, REAL275, Intrinsics
 from hspose.ops.graph import random_subsample
-from hspose.precision import check_precision, matrix_products, warn_if_emulated
+from hspose.precision import check_precision, network_products, warn_if_emulated
 from hspose.process import torch_threads
 from hspose.seeding import frame_generator
 from hspose.structures import ObjectPose
@@ -236,7 +236,7 @@ class _TorchBackend:
         self.num_points = None  # any N the model accepts
 
     def __call__(self, points, category, keep1, keep2):
-        with torch_threads(self.threads), torch.inference_mode(), matrix_products(self.precision):
+        with torch_threads(self.threads), torch.inference_mode(), network_products(self.precision, self.model):
             out = self.model(torch.from_numpy(points).to(self.device), torch.from_numpy(category).to(self.device),
                              neighbors={"pool1_keep": keep1, "pool2_keep": keep2})
             return tuple(t.float().cpu().numpy() for t in (out.rotation, out.translation, out.size))
@@ -301,8 +301,8 @@ class PoseEstimator:
 
         ``threads``: torch's thread count during each forward, the caller's count restored after it
         (:func:`hspose.process.torch_threads`); ``None`` runs with the process's count.
-        ``precision``: ``"float32"`` (the default), or ``"bf16"``: the learned layers' matrix
-        products in bfloat16, the neighbour search, pooling and pose assembly as in float32
+        ``precision``: ``"float32"`` (the default), or ``"bf16"``: the heads' matrix products in
+        bfloat16; the encoder, the neighbour search, pooling and pose assembly as in float32
         (:mod:`hspose.precision`); on a device without native bfloat16 products it logs one
         warning and runs, slower than float32.
         """

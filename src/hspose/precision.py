@@ -1,18 +1,22 @@
-"""Inference precision: the learned layers' matrix products in bfloat16, everything else as it is.
+"""Inference precision: the heads' matrix products in bfloat16, everything else as it is.
 
 ``precision="bf16"`` (:class:`hspose.inference.PoseEstimator`, ``hspose predict --precision``)
-runs every product of an activation with a learned weight in bfloat16 and returns its result in
-float32: the inputs are rounded to bfloat16, the product accumulates in float32 inside the GEMM
-kernel (oneDNN on CPU, cuBLAS on CUDA) and its output is rounded to bfloat16 once, then widened;
-a bias is added in float32. Those products are every ``torch.nn.functional.linear`` and
-``torch.addmm`` call with float32 operands, which is how ``nn.Linear``, ``SplitLinear``, the
-BatchNorm-folded linears of the heads and the 3D-GC feature transform multiply by their weights.
-A product with fewer than :data:`NARROW` columns in its input or its output stays float32, at a
-negligible cost: the layers on raw coordinates (the first STE, 3 × C per point; bfloat16's 8
-significant bits would move a centred point by up to 0.4 % of its distance from the centroid
-before anything else sees it; the translation head's xyz part is multiplied in one product with
-the other per-point features, so it is rounded with them) and the heads' last layers, whose
-outputs are the pose itself (axes, confidences, translation and size residuals).
+runs every product of an activation with a learned weight of the heads (three quarters of the
+network's FLOPs) in bfloat16 and returns its result in float32: the inputs are rounded to
+bfloat16, the product accumulates in float32 inside the GEMM kernel (oneDNN on CPU, cuBLAS on
+CUDA) and its output is rounded to bfloat16 once, then widened; a bias is added in float32. Those
+products are every ``torch.nn.functional.linear`` and ``torch.addmm`` call with float32 operands
+(:func:`matrix_products`), which is how ``nn.Linear``, ``SplitLinear`` and the BatchNorm-folded
+linears of the heads multiply by their weights.
+
+The encoder stays float32 (:func:`network_products`): its features choose the feature-space
+neighbours (RF-F) of every later layer, and features rounded to bfloat16 re-pick near-tied
+neighbours, which moves a trained network's poses by degrees where the heads' rounding alone
+moves them by a tenth of that (docs/performance.md, "Reduced precision (bf16)").
+In the heads, a product with fewer than :data:`NARROW` columns in its input or its output stays
+float32, at a negligible cost: the last layers, whose outputs are the pose itself (axes,
+confidences, translation and size residuals). The translation head's first layer multiplies the
+centred xyz in one product with the other per-point features, so those are rounded with them.
 
 Nothing else changes: the neighbour searches rank in float64 (their products are float64, which
 this never touches), the graph-convolution maxima and the pooling run on float32 features in
@@ -31,13 +35,16 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 from torch.overrides import TorchFunctionMode
 
 __all__ = ["PRECISIONS", "NARROW", "check_precision", "bfloat16_flags", "native_bfloat16",
-           "warn_if_emulated", "matrix_products"]
+           "warn_if_emulated", "matrix_products", "network_products"]
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +53,8 @@ PRECISIONS = ("float32", "bf16")
 # later Xeons), AMX-BF16 (tile products, Sapphire Rapids), Arm's BF16 extension (``bf16`` in
 # /proc/cpuinfo's Features). Without one of them oneDNN emulates bfloat16 through float32.
 _CPU_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
-# Products with fewer input or output columns stay float32: the layers on xyz (3 inputs) and the
-# heads' output layers (4, 4 and 6 outputs); module docstring. Every hidden layer is wider.
+# Products with fewer input or output columns stay float32: the heads' output layers (4, 4 and 6
+# outputs) and any layer on bare xyz (3 inputs); module docstring. Every hidden layer is wider.
 NARROW = 8
 _warned: set[str] = set()
 
@@ -108,10 +115,42 @@ def warn_if_emulated(device: str | torch.device) -> bool:
 
 
 class _Bfloat16Products(TorchFunctionMode):
-    """Rewrites float32 ``linear`` / ``addmm`` calls into bfloat16 products with float32 results."""
+    """Rewrites float32 ``linear`` / ``addmm`` calls into bfloat16 products with float32 results,
+    except while one of ``float32_modules`` runs (in the thread that entered the context)."""
+
+    def __init__(self, float32_modules: Sequence[nn.Module] = ()):
+        super().__init__()
+        self._float32_modules = tuple(float32_modules)
+        self._handles: list = []
+        self._paused = 0
+        self._thread: int | None = None
+
+    def __enter__(self):
+        self._thread, self._paused = threading.get_ident(), 0
+        for module in self._float32_modules:
+            self._handles.append(module.register_forward_pre_hook(self._pause))
+            # always_call: an exception inside the module still resumes the bfloat16 products.
+            self._handles.append(module.register_forward_hook(self._resume, always_call=True))
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        for handle in self._handles:
+            handle.remove()
+        self._handles.clear()
+        return super().__exit__(*exc)
+
+    def _pause(self, *_):
+        if threading.get_ident() == self._thread:  # another thread's call of the same model is not ours
+            self._paused += 1
+
+    def _resume(self, *_):
+        if threading.get_ident() == self._thread:
+            self._paused -= 1
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
+        if self._paused:
+            return func(*args, **kwargs)
         if func is F.linear:
             x = args[0] if args else kwargs.get("input")
             weight = args[1] if len(args) > 1 else kwargs.get("weight")
@@ -133,11 +172,18 @@ def _float32(x, weight, bias) -> bool:
         bias is None or (isinstance(bias, torch.Tensor) and bias.dtype == torch.float32))
 
 
-def matrix_products(precision: str):
-    """A context in which the learned layers' products run at ``precision`` (module docstring).
+def matrix_products(precision: str, float32_modules: Sequence[nn.Module] = ()):
+    """A context in which float32 ``linear`` / ``addmm`` products run at ``precision`` (module
+    docstring), except inside ``float32_modules``. For a network, :func:`network_products`.
 
     ``"float32"`` is a no-op context: the code path is exactly the one without it.
     """
     if check_precision(precision) == "float32":
         return contextlib.nullcontext()
-    return _Bfloat16Products()
+    return _Bfloat16Products(float32_modules)
+
+
+def network_products(precision: str, model: nn.Module):
+    """The context an :class:`~hspose.model.hspose.HSPose` forward runs in at ``precision``: its
+    heads' products in bfloat16, its encoder's in float32 (module docstring)."""
+    return matrix_products(precision, (model.encoder,))

@@ -13,8 +13,8 @@ from hspose.cli import main
 from hspose.inference import PoseEstimator, draw_keep_sets, frame_generator
 
 # bf16 against float32 on the small random-weight models of these tests (inference_helpers.SMALL)
-# and the five-box frame: measured at most 0.16° / 0.034 mm / 0.036 mm (rotation angle, largest
-# translation and size component) over D0, A0 and E0. The bounds leave about 3x; a planted bf16
+# and the five-box frame: measured at most 0.32° / 0.009 mm / 0.016 mm (rotation angle, largest
+# translation and size component) over D0, A0 and E0, the largest angle on A0. A planted bf16
 # neighbour search reaches 1.2° / 0.16 mm / 0.40 mm on A0 (below).
 MAX_ANGLE_DEG = 0.5
 MAX_TRANSLATION_M = 1e-4
