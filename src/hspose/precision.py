@@ -11,8 +11,9 @@ linears of the heads multiply by their weights.
 
 The encoder stays float32 (:func:`network_products`): its features choose the feature-space
 neighbours (RF-F) of every later layer, and features rounded to bfloat16 re-pick near-tied
-neighbours, which moves a trained network's poses by degrees where the heads' rounding alone
-moves them by a tenth of that (docs/performance.md, "Reduced precision (bf16)").
+neighbours: on the demo model that moved a detection's pose by 0.57° and 0.95 mm (medians, 5° and
+2 mm at the 95th percentile), the heads' rounding alone by a fifth of that, for about a tenth of
+the frame time (docs/performance.md, "Reduced precision (bf16)").
 In the heads, a product with fewer than :data:`NARROW` columns in its input or its output stays
 float32, at a negligible cost: the last layers, whose outputs are the pose itself (axes,
 confidences, translation and size residuals). The translation head's first layer multiplies the
@@ -27,8 +28,8 @@ Why not ``torch.autocast``: it returns bfloat16 from each product, so every memo
 after it (BatchNorm, ReLU, the graph-convolution maxima, the gathers) runs in bfloat16, off the
 float32 native kernels, and its matrix-product list also covers the rotation assembly's ``@``.
 ``benchmarks/bench_predict.py`` measures both side by side (docs/performance.md, "Reduced
-precision (bf16)"): a D0 frame of 5 objects took 0.51-0.58x its float32 time this way and
-0.56-0.77x under autocast on a 2-core AVX-512 BF16 CPU.
+precision (bf16)"): a D0 frame of 5 objects took 0.68x its float32 time this way and 0.81x with
+autocast around the whole forward, on a 2-core AVX-512 BF16 CPU.
 """
 
 from __future__ import annotations

@@ -45,9 +45,9 @@ def add_arguments(parser):
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: the library default)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--precision", default="float32", choices=("float32", "bf16"),
-                        help="the network's learned products: float32 (default) or bf16 (bfloat16 products, "
-                             "faster on CPUs with avx512_bf16/amx_bf16 and on recent GPUs; neighbour search "
-                             "and pose assembly stay float32/float64)")
+                        help="float32 (default) or bf16: the heads' matrix products in bfloat16, faster on CPUs "
+                             "with avx512_bf16/amx_bf16 and on recent GPUs; the encoder, neighbour search and "
+                             "pose assembly stay float32/float64")
 
 
 def intrinsics(value):
