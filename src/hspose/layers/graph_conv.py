@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from hspose.ops.graph import neighbor_directions, unit_vectors
 from hspose.ops.knn import knn_gather
-from hspose.ops.sparse_max import flat_rows, kernel_response_max
+from hspose.ops.sparse_max import kernel_response_max
 
 __all__ = ["graph_conv_response", "GraphConv3d", "SurfaceConv3d", "SUPPORT_REDUCTIONS"]
 
@@ -45,37 +45,18 @@ def graph_conv_response(
     """
     b, n, k, _ = directions.shape
     c = kernel_directions.shape[1] // num_supports
-    if torch.compiler.is_exporting():
-        response = _response_by_neighbor(directions, kernel_directions, neighbors, support_features)
-    elif directions.requires_grad:
+    if directions.requires_grad:
         # Differentiating through the point positions: the plain expression, which autograd handles.
         theta = torch.relu(directions @ kernel_directions)
         if support_features is not None:
             theta = theta * knn_gather(support_features, neighbors)
         response = theta.amax(dim=2)
     else:
-        # Row chunks in cache, and in training a winners-only backward (hspose.ops.sparse_max):
-        # the (B, N, k, S·C) product is never held.
+        # Row chunks in cache (a running max over the neighbours in an export), and in training a
+        # winners-only backward (hspose.ops.sparse_max): the (B, N, k, S·C) product is never held.
         response = kernel_response_max(directions, kernel_directions, neighbors, support_features)
     response = response.view(b, n, num_supports, c)
     return response.mean(dim=2) if reduction == "mean" else response.sum(dim=2)
-
-
-def _response_by_neighbor(directions: Tensor, kernel: Tensor, neighbors: Tensor, support: Tensor | None) -> Tensor:
-    """For export: row chunks would fix the batch size of the graph; a static loop over the k
-    neighbours with a running max gives the same numbers and never holds (B·N, k, S·C)."""
-    b, n, k, _ = directions.shape
-    flat_dirs = directions.reshape(b * n, k, 3)
-    if support is not None:
-        flat_neighbors = flat_rows(neighbors, n)
-        flat_support = support.reshape(b * n, -1)
-    response = None
-    for j in range(k):
-        theta = torch.relu(flat_dirs[:, j] @ kernel)  # (B·N, S·C)
-        if support is not None:
-            theta = theta * flat_support[flat_neighbors[:, j]]
-        response = theta if response is None else torch.maximum(response, theta)
-    return response.view(b, n, -1)
 
 
 def _check_reduction(reduction: str) -> str:

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import contextlib
 import os
-import threading
 from collections.abc import Iterator
 
 import torch
 from torch import Tensor
+
+from hspose.ops.thread_switch import ThreadSwitch
 
 __all__ = ["emulated", "is_accelerated", "device_checks", "float32_ranking", "temporary_bytes", "CPU_TEMPORARY_BYTES"]
 
@@ -39,23 +40,19 @@ CPU_TEMPORARY_BYTES = 1 << 30
 # The smallest budget on a GPU whatever its free memory says (a chunk must hold a few rows).
 MIN_TEMPORARY_BYTES = 64 << 20
 
-_state = threading.local()
+_emulation = ThreadSwitch()
 
 
 @contextlib.contextmanager
 def emulated() -> Iterator[None]:
     """Apply the accelerator rules to CPU tensors in this thread (nestable)."""
-    depth = getattr(_state, "depth", 0)
-    _state.depth = depth + 1
-    try:
+    with _emulation.on():
         yield
-    finally:
-        _state.depth = depth
 
 
 def is_accelerated(tensor: Tensor) -> bool:
     """Whether ``tensor`` follows the accelerator rules: any non-CPU device, or CPU inside :func:`emulated`."""
-    return tensor.device.type != "cpu" or getattr(_state, "depth", 0) > 0
+    return tensor.device.type != "cpu" or _emulation.active
 
 
 def device_checks(tensor: Tensor) -> bool:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.ops import accelerator, native
+from hspose.ops import accelerator, native, paths
 from hspose.ops.knn import knn_gather
+from hspose.ops.native import operators
 from hspose.ops.sparse_max import flat_rows, gather_max
 
 __all__ = ["unit_vectors", "cloud_centroid", "neighbor_directions", "neighborhood_max", "random_subsample",
@@ -44,8 +45,6 @@ def neighborhood_max(features: Tensor, idx: Tensor) -> Tensor:
 
     Row chunks in cache; with gradients only the winning neighbour per output is kept (:func:`gather_max`).
     """
-    if torch.compiler.is_exporting():
-        return knn_gather(features, idx).amax(dim=2)
     return gather_max(features, idx)
 
 
@@ -91,7 +90,7 @@ class _GatherRows(torch.autograd.Function):
 def upsample_nearest(features: Tensor, nearest: Tensor) -> Tensor:
     """Copy each fine point's nearest coarse feature: (B, M, C), (B, N) → (B, N, C)."""
     b, m, c = features.shape
-    if torch.compiler.is_exporting():
+    if paths.choose(features, native_kernel=False) == paths.EXPORT:
         batch = torch.arange(b, device=features.device).unsqueeze(1)
         return features[batch, nearest]
     if accelerator.is_accelerated(features):
@@ -116,7 +115,7 @@ class _AddUpsampled(torch.autograd.Function):
         ctx.mark_dirty(out)
         ctx.save_for_backward(index)
         ctx.num_rows = source.shape[0]
-        native.gather_add_(out.view(-1, out.shape[-1]), source, index)
+        operators.add_gathered(out.view(-1, out.shape[-1]), source, index)
         return out
 
     @staticmethod
@@ -137,10 +136,11 @@ def add_upsampled_(out: Tensor, features: Tensor, nearest: Tensor) -> Tensor:
     n = nearest.shape[1]
     if out.shape != (b, n, c):
         raise ValueError(f"out has shape {tuple(out.shape)}, expected {(b, n, c)}")
-    if torch.compiler.is_exporting():  # no data-dependent checks in a traced graph
+    path = paths.choose(out, features)
+    if path == paths.EXPORT:  # no data-dependent checks in a traced graph
         return out.add_(upsample_nearest(features, nearest))
     native.check_index(nearest, m, "upsampling indices")
-    if not (out.is_contiguous() and native.supports(out, features)):
+    if path == paths.REFERENCE or not out.is_contiguous():
         return out.add_(upsample_nearest(features, nearest))
     flat = flat_rows(nearest, m)
     return _AddUpsampled.apply(out, features.reshape(b * m, c).contiguous(), flat)
@@ -157,8 +157,9 @@ def add_parts_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: 
     b, n, c = out.shape
     tensors = [out, *(f for f, _ in upsampled), per_object]
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
-    if (needs_grad or len(upsampled) > 2 or torch.compiler.is_exporting() or not out.is_contiguous()
-            or not native.supports(*tensors)):
+    # The one-pass kernel: no gradients, at most two upsampled terms, a contiguous out.
+    one_pass = not needs_grad and len(upsampled) <= 2 and out.is_contiguous()
+    if paths.choose(*tensors, native_kernel=one_pass) != paths.NATIVE:
         for features, nearest in upsampled:
             out = add_upsampled_(out, features, nearest)
         if per_object is not None:
@@ -174,5 +175,6 @@ def add_parts_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: 
         flat = flat_rows(nearest, m)
         flat_terms.append((features.reshape(b * m, c).contiguous(), flat))
     per_object = None if per_object is None else per_object.contiguous()
-    native.add_rows_(out.view(b * n, c), flat_terms, per_object, n, relu)
+    (first, first_index), (second, second_index) = [*flat_terms, (None, None), (None, None)][:2]
+    operators.add_rows(out.view(b * n, c), first, first_index, second, second_index, per_object, n, relu)
     return out

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.ops import accelerator, native
+from hspose.ops import accelerator, paths
+from hspose.ops.native import operators
 
 __all__ = ["squared_distances", "knn_indices", "knn_gather", "nearest_index"]
 
@@ -55,13 +56,14 @@ POINT_DIMENSIONS = 8
 
 
 def _native_select(x: Tensor, y: Tensor | None, k: int) -> Tensor:
-    """The same ranking on CPU through hspose.ops.native: one float64 GEMM, then a fused selection
-    that forms each distance as it compares it (no (N, M) matrix written, masked or sorted)."""
+    """The same ranking on CPU through the native operators (``torch.ops.hspose.knn_select*``): one
+    float64 GEMM, then a fused selection that forms each distance as it compares it (no (N, M)
+    matrix written, masked or sorted)."""
     exclude_self = y is None  # a search of a set against itself never returns the point itself
     x, y, xx, column = _ranking_terms(x, y)
     if x.shape[-1] <= POINT_DIMENSIONS:
-        return native.knn_select_points(x, y.transpose(1, 2), xx, column, k, exclude_self)
-    return native.knn_select(torch.bmm(x, y.transpose(1, 2)), xx, column, k, exclude_self)
+        return operators.knn_select_points(x, y.transpose(1, 2), xx, column, k, exclude_self)
+    return operators.knn_select(torch.bmm(x, y.transpose(1, 2)), xx, column, k, exclude_self)
 
 
 # Candidates the float32 pass keeps beyond k for the exact re-ranking (accelerators): a neighbour of
@@ -145,12 +147,13 @@ def knn_indices(points: Tensor, k: int, chunk_size: int | None = None) -> Tensor
     n = points.shape[1]
     if not 1 <= k < n:
         raise ValueError(f"need 1 <= k < N for a self-excluding kNN, got k={k}, N={n}")
-    if torch.compiler.is_exporting():
+    path = paths.choose(points, native_kernel=k <= 256)  # the selection buffer holds 256
+    if path == paths.EXPORT:
         # A Python loop over batch chunks would fix the batch size of an exported graph.
         eye = torch.eye(n, dtype=torch.bool, device=points.device)
         distance = _ranking_distances(points).masked_fill(eye, float("inf"))
         return distance.topk(k, dim=-1, largest=False, sorted=True).indices
-    use_native = native.supports(points) and k <= 256
+    use_native = path == paths.NATIVE
     use_float32 = not use_native and _float32_ranking(points)
     step = _clouds_per_chunk(points, k, chunk_size)
     eye = None if use_native or use_float32 else torch.eye(n, dtype=torch.bool, device=points.device)
@@ -181,8 +184,9 @@ def knn_gather(features: Tensor, idx: Tensor) -> Tensor:
 
 def nearest_index(target: Tensor, source: Tensor) -> Tensor:
     """For each target point the index of its nearest source point: (B, N1, 3), (B, N2, 3) → (B, N1)."""
-    if native.supports(target, source):
+    path = paths.choose(target, source)
+    if path == paths.NATIVE:
         return _native_select(target, source, 1).squeeze(-1)
-    if not torch.compiler.is_exporting() and _float32_ranking(target):
+    if path == paths.REFERENCE and _float32_ranking(target):
         return _reranked(target, source, 1, exclude_self=False).squeeze(-1)
     return _ranking_distances(target, source).argmin(dim=-1)

@@ -13,10 +13,13 @@ whose backward routes to the returned index), where ``amax`` would split it even
 a non-zero value need two neighbours with bit-identical products (duplicated points of tiled
 clouds); zero-valued ties receive no gradient in either convention.
 
-On CPU (float32, float64) the fused C kernels of :mod:`hspose.ops.native` do both passes: each
-output is a running max in registers, so the product never reaches memory (about 10x fewer bytes
-moved than the chunked PyTorch path, which remains for CUDA, bfloat16, export and machines without
-a C compiler; the two agree to the last bit of the products' rounding).
+On CPU (float32, float64) the fused C kernels of :mod:`hspose.ops.native` do both passes, called
+as the registered operators ``torch.ops.hspose.kernel_response_max`` and ``gather_max`` with their
+winners-only backwards (:mod:`hspose.ops.native.operators`): each output is a running max in
+registers, so the product never reaches memory (about 10x fewer bytes moved than the chunked
+PyTorch path, which remains for CUDA, bfloat16 and machines without a C compiler; the two agree to
+the last bit of the products' rounding). An export traces a third form, with no chunk loop
+(:mod:`hspose.ops.paths`). Each public function below is its op's one dispatch point.
 
 Deterministic: ``scatter_add_`` on CPU reduces each output column in one thread in index order, and
 the native backward splits columns between threads, each accumulating its columns in row order.
@@ -27,7 +30,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hspose.ops import accelerator, native
+from hspose.ops import accelerator, native, paths
+from hspose.ops.knn import knn_gather
+from hspose.ops.native import operators
 
 __all__ = ["kernel_response_max", "gather_max", "flat_rows"]
 
@@ -96,9 +101,8 @@ def _needs_grad(*tensors: Tensor | None) -> bool:
 
 def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None,
                      keep_winner: bool) -> tuple[Tensor, Tensor | None]:
-    """The forward, chunk by chunk: max over k of relu(d·kernel)[·support] and (optionally) the winner."""
-    if native.supports(directions, kernel, support):
-        return native.response_forward(directions, kernel.contiguous(), flat_neighbors, support, keep_winner)
+    """The PyTorch forward, chunk by chunk: max over k of relu(d·kernel)[·support] and (optionally)
+    the winner."""
     rows, k, _ = directions.shape
     step = _rows_per_chunk(k, kernel.shape[1], directions)
 
@@ -118,6 +122,8 @@ def _response_chunks(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor,
 
 
 class _KernelResponseMax(torch.autograd.Function):
+    """The PyTorch path with the winners-only backward (the native path's is registered with its operator)."""
+
     @staticmethod
     def forward(ctx, directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None):
         out, winner = _response_chunks(directions, kernel, flat_neighbors, support, keep_winner=True)
@@ -129,11 +135,6 @@ class _KernelResponseMax(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         directions, kernel, flat_neighbors, winner, support = ctx.saved_tensors
         want_support = ctx.has_support and ctx.needs_input_grad[3]
-        if native.supports(directions, kernel, support, grad_out):
-            grad_kernel, grad_support = native.response_backward(
-                directions, kernel.contiguous(), flat_neighbors, winner, support, grad_out.contiguous(),
-                ctx.needs_input_grad[1], want_support)
-            return None, grad_kernel, None, grad_support
         rows, k, _ = directions.shape
         sc = kernel.shape[1]
         want_kernel = ctx.needs_input_grad[1]
@@ -178,6 +179,9 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
     Returns:
         (B, N, S·C), before the reduction over supports.
     """
+    path = paths.choose(directions, kernel, support)
+    if path == paths.EXPORT:
+        return _response_by_neighbor(directions, kernel, neighbors, support)
     b, n, k, _ = directions.shape
     if k > 255:
         raise ValueError(f"at most 255 neighbours, got {k}")
@@ -188,16 +192,35 @@ def kernel_response_max(directions: Tensor, kernel: Tensor, neighbors: Tensor,
     flat = flat_rows(neighbors, n)
     native.check_index(neighbors, n)
     flat_directions = directions.reshape(b * n, k, 3).contiguous()
-    if _needs_grad(kernel, support):
+    needs_grad = _needs_grad(kernel, support)
+    if path == paths.NATIVE:
+        out = operators.kernel_response_max(flat_directions, kernel, flat, flat_support, needs_grad)[0]
+    elif needs_grad:
         out = _KernelResponseMax.apply(flat_directions, kernel, flat, flat_support)
     else:
         out = _response_chunks(flat_directions, kernel, flat, flat_support, keep_winner=False)[0]
     return out.view(b, n, -1)
 
 
+def _response_by_neighbor(directions: Tensor, kernel: Tensor, neighbors: Tensor, support: Tensor | None) -> Tensor:
+    """For export: row chunks would fix the batch size of the graph; a static loop over the k
+    neighbours with a running max gives the same numbers and never holds (B·N, k, S·C)."""
+    b, n, k, _ = directions.shape
+    flat_dirs = directions.reshape(b * n, k, 3)
+    if support is not None:
+        flat_neighbors = flat_rows(neighbors, n)
+        flat_support = support.reshape(b * n, -1)
+    response = None
+    for j in range(k):
+        theta = torch.relu(flat_dirs[:, j] @ kernel)  # (B·N, S·C)
+        if support is not None:
+            theta = theta * flat_support[flat_neighbors[:, j]]
+        response = theta if response is None else torch.maximum(response, theta)
+    return response.view(b, n, -1)
+
+
 def _gather_max_chunks(features: Tensor, flat_neighbors: Tensor, keep_winner: bool) -> tuple[Tensor, Tensor | None]:
-    if native.supports(features):
-        return native.gather_max_forward(features, flat_neighbors, keep_winner)
+    """The PyTorch forward, chunk by chunk: max over k and (optionally) the winner."""
     rows, k = flat_neighbors.shape
     c = features.shape[1]
 
@@ -210,6 +233,8 @@ def _gather_max_chunks(features: Tensor, flat_neighbors: Tensor, keep_winner: bo
 
 
 class _GatherMax(torch.autograd.Function):
+    """The PyTorch path with the winners-only backward (the native path's is registered with its operator)."""
+
     @staticmethod
     def forward(ctx, features: Tensor, flat_neighbors: Tensor):
         out, winner = _gather_max_chunks(features, flat_neighbors, keep_winner=True)
@@ -221,8 +246,6 @@ class _GatherMax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         flat_neighbors, winner = ctx.saved_tensors
-        if native.supports(grad_out) and grad_out.dtype == ctx.dtype:
-            return native.gather_max_backward(flat_neighbors, winner, grad_out.contiguous(), ctx.num_source), None
         source = flat_neighbors.gather(1, winner.long())  # (rows, C) winning source row
         grad = grad_out.new_zeros(ctx.num_source, grad_out.shape[1], dtype=ctx.dtype)
         grad.scatter_add_(0, source, grad_out.contiguous().to(grad.dtype))
@@ -231,13 +254,19 @@ class _GatherMax(torch.autograd.Function):
 
 def gather_max(features: Tensor, neighbors: Tensor) -> Tensor:
     """Channel-wise max over each point's neighbours, (B, M, C), (B, N, k) → (B, N, C), lean backward."""
+    path = paths.choose(features)
+    if path == paths.EXPORT:
+        return knn_gather(features, neighbors).amax(dim=2)
     b, m, c = features.shape
     n, k = neighbors.shape[1:]
     if k > 255:
         raise ValueError(f"at most 255 neighbours, got {k}")
     flat_features, flat = features.reshape(b * m, c).contiguous(), flat_rows(neighbors, m)
     native.check_index(neighbors, m)
-    if _needs_grad(features):
+    needs_grad = _needs_grad(features)
+    if path == paths.NATIVE:
+        out = operators.gather_max(flat_features, flat, needs_grad)[0]
+    elif needs_grad:
         out = _GatherMax.apply(flat_features, flat)
     else:
         out = _gather_max_chunks(flat_features, flat, keep_winner=False)[0]

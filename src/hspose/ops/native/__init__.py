@@ -4,11 +4,13 @@
 The kernels are plain C with no PyTorch headers, so a build takes about a
 second; the shared library is cached per source, compiler and CPU under
 ``$HSPOSE_CACHE_DIR`` (default ``$XDG_CACHE_HOME/hspose`` or ``~/.cache/hspose``) and loaded with
-ctypes. ctypes releases the GIL during a call, so a pool of Python threads runs disjoint row (or
-column) ranges in parallel, as many as ``torch.get_num_threads()``.
+ctypes, every entry point typed from one table (:mod:`.signatures`). ctypes releases the GIL during
+a call, so the process's thread pool (:mod:`.pool`) runs disjoint row (or column) ranges in
+parallel, as many as ``torch.get_num_threads()``. :mod:`.operators` registers the kernels as
+PyTorch operators (``torch.ops.hspose.*``), which is how the ops of :mod:`hspose.ops` call them.
 
 Everything here is optional: without a C compiler, with ``HSPOSE_NATIVE=0``, for CUDA tensors or
-other dtypes, :func:`available` is false and :mod:`hspose.ops.sparse_max` uses its PyTorch path,
+other dtypes, :func:`supports` is false and each op of :mod:`hspose.ops` uses its PyTorch path,
 which computes the same values (the products may round differently in the last bit).
 """
 
@@ -24,45 +26,38 @@ import subprocess
 import tempfile
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from hspose.ops import accelerator
+from hspose.ops.native import signatures
+from hspose.ops.native.pool import run_split
+from hspose.ops.thread_switch import ThreadSwitch
 
 __all__ = ["available", "supports", "disabled", "response_forward", "response_backward", "gather_max_forward",
            "gather_max_backward", "gather_add_", "add_rows_", "knn_select", "knn_select_points", "check_index",
-           "cache_dir"]
+           "cache_dir", "kernel"]
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("sparse_max.c", "knn.c"))
 ABI = 1  # hspose_native_abi() of the current source
 FLAGS = ["-O3", "-ffp-contract=off", "-fPIC", "-shared", "-std=c11"]
-# Work items below this many multiply-adds run on the calling thread: a pool hand-off costs ~50 µs.
-PARALLEL_MIN_WORK = 1 << 18
 
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
+_kernels: dict[str, signatures.Kernel] = {}
 _tried = False
-_switched_off = threading.local()  # per thread: a caller's disabled() block leaves other threads alone
-_pool: ThreadPoolExecutor | None = None
-_pool_size = 0
-
-_i64, _ptr = ctypes.c_int64, ctypes.c_void_p
-_SIGNATURES = {
-    "response_forward": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _i64, _ptr, _ptr],
-    "response_backward": [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr, _i64, _ptr, _ptr, _ptr],
-    "gather_max_forward": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
-    "gather_max_backward": [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
-    "gather_add": [_i64, _i64, _i64, _ptr, _ptr, _ptr],
-    "add_rows": [_i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _i64, _i64],
-}
-_SINGLE = {"knn_select_f64": [_i64, _i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _ptr],
-           "knn_select_points_f64": [_i64] * 7 + [_ptr] * 5}
+_switched_off = ThreadSwitch()  # per thread: a caller's disabled() block leaves other threads alone
 _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 
 
+def _reset_lock_in_child() -> None:
+    global _lock
+    _lock = threading.Lock()  # a build in another thread of the parent holds no lock in the child
+
+
+os.register_at_fork(after_in_child=_reset_lock_in_child)
 def cache_dir() -> Path:
     root = os.environ.get("HSPOSE_CACHE_DIR") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "hspose")
@@ -118,14 +113,11 @@ def _load() -> ctypes.CDLL | None:
     if not target.exists():
         _build(compiler, target)
     library = ctypes.CDLL(str(target))
+    library.hspose_native_abi.restype = ctypes.c_int
     if library.hspose_native_abi() != ABI:
         raise RuntimeError(f"{target} is a build of another source version")
-    for name, argtypes in _SIGNATURES.items():
-        for suffix in _SUFFIX.values():
-            function = getattr(library, f"{name}_{suffix}")
-            function.argtypes, function.restype = argtypes, ctypes.c_int
-    for name, argtypes in _SINGLE.items():
-        getattr(library, name).argtypes, getattr(library, name).restype = argtypes, ctypes.c_int
+    _kernels.clear()
+    _kernels.update(signatures.bind(library))
     return library
 
 
@@ -156,50 +148,38 @@ def disabled():
     The native kernels sum in their own order, so their float32 features differ from the operator
     path's in the last bits; feature-space neighbour selection (RF-F) can then order a near-tie
     differently. ``hspose.export`` checks a graph against the path it was traced from."""
-    depth = getattr(_switched_off, "depth", 0)
-    _switched_off.depth = depth + 1
-    try:
+    with _switched_off.on():
         yield
-    finally:
-        _switched_off.depth = depth
+
+
+@torch.compiler.assume_constant_result
+def _enabled() -> bool:
+    """Built and not switched off in this thread. ``torch.compile`` evaluates it once while tracing
+    (a compiled graph keeps the path it was traced with), instead of breaking the graph on the
+    loader's lock and ctypes objects."""
+    return not _switched_off.active and available()
 
 
 def supports(*tensors: Tensor | None) -> bool:
     """Whether the native kernels can take these tensors (CPU, float32 or float64, not exporting,
     not inside :func:`disabled`)."""
     first = next(t for t in tensors if t is not None)
-    if getattr(_switched_off, "depth", 0):
-        return False
     return (first.device.type == "cpu" and first.dtype in _SUFFIX and not torch.compiler.is_exporting()
             and all(t is None or (t.device.type == "cpu" and t.dtype == first.dtype) for t in tensors)
-            and available())
+            and _enabled())
 
 
-def _parallel(function, total: int, work: int, *args) -> None:
-    """Run ``function(start, stop, *args)`` over [0, total) split into one range per thread."""
-    global _pool, _pool_size
-    threads = max(1, min(torch.get_num_threads(), total))
-    if threads == 1 or work < PARALLEL_MIN_WORK:
-        _check(function(0, total, *args))
-        return
-    with _lock:
-        if _pool is None or _pool_size < threads:
-            if _pool is not None:
-                _pool.shutdown(wait=False)  # a wider pool replaces it; its idle threads exit
-            _pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="hspose-native")
-            _pool_size = threads
-        pool = _pool
-    bounds = [total * i // threads for i in range(threads + 1)]
-    futures = [pool.submit(function, bounds[i], bounds[i + 1], *args) for i in range(threads)]
-    for future in futures:
-        _check(future.result())
+def kernel(name: str, dtype: torch.dtype | None = None) -> signatures.Kernel:
+    """The loaded entry point ``name`` (``name_f32`` / ``name_f64`` for ``dtype``), typed from the table."""
+    if library() is None:
+        raise RuntimeError("the native kernels are not built")
+    return _kernels[name if dtype is None else f"{name}_{_SUFFIX[dtype]}"]
 
 
-def _check(code: int) -> None:
-    if code == 1:
-        raise MemoryError("native kernel: out of memory")
-    if code != 0:
-        raise ValueError(f"native kernel refused its arguments (code {code})")
+def _run(name: str, dtype: torch.dtype | None, total: int, work: int, **arguments) -> None:
+    """Kernel ``name`` over [0, total) on the pool, its arguments by parameter name."""
+    entry = kernel(name, dtype)
+    run_split(entry.function, total, work, entry.arguments(arguments))
 
 
 def check_index(index: Tensor, bound: int, what: str = "neighbour indices") -> None:
@@ -233,8 +213,11 @@ def _rows(t: Tensor | None) -> tuple[int | None, int]:
     return t.data_ptr(), t.stride(0)
 
 
-def _fn(name: str, dtype: torch.dtype):
-    return getattr(library(), f"{name}_{_SUFFIX[dtype]}")
+def _check_dtype(dtype: torch.dtype, *tensors: Tensor | None) -> None:
+    """Every float operand in ``dtype``: the kernel reads their memory as that C type."""
+    for t in tensors:
+        if t is not None and t.dtype != dtype:
+            raise ValueError(f"native kernels take operands of one dtype, got {t.dtype} with {dtype}")
 
 
 def response_forward(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor, support: Tensor | None,
@@ -243,10 +226,13 @@ def response_forward(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor,
     (rows, S·C), winners."""
     rows, k, _ = directions.shape
     sc = kernel.shape[1]
+    _check_dtype(directions.dtype, kernel, support)
     out = directions.new_empty(rows, sc)
     winner = torch.empty(rows, sc, dtype=torch.uint8) if keep_winner else None
-    _parallel(_fn("response_forward", directions.dtype), rows, rows * k * sc, k, sc, _p(directions),
-              _p(kernel), _p(flat_neighbors), *_rows(support), _p(out), _p(winner))
+    support_rows, support_stride = _rows(support)
+    _run("response_forward", directions.dtype, rows, rows * k * sc, k=k, sc=sc, dirs=_p(directions),
+         kernel=_p(kernel), idx=_p(flat_neighbors), support=support_rows, ss=support_stride, out=_p(out),
+         winner=_p(winner))
     return out, winner
 
 
@@ -255,11 +241,13 @@ def response_backward(directions: Tensor, kernel: Tensor, flat_neighbors: Tensor
                       want_support: bool) -> tuple[Tensor | None, Tensor | None]:
     rows, k, _ = directions.shape
     sc = kernel.shape[1]
+    _check_dtype(directions.dtype, kernel, support, grad_out)
     grad_kernel = torch.empty_like(kernel) if want_kernel else None
     grad_support = support.new_zeros(support.shape) if want_support else None  # contiguous
-    _parallel(_fn("response_backward", directions.dtype), sc, rows * sc, rows, k, sc, _p(directions),
-              _p(kernel), _p(flat_neighbors), _p(winner), *_rows(support), _p(grad_out), _p(grad_kernel),
-              _p(grad_support))
+    support_rows, support_stride = _rows(support)
+    _run("response_backward", directions.dtype, sc, rows * sc, rows=rows, k=k, sc=sc, dirs=_p(directions),
+         kernel=_p(kernel), idx=_p(flat_neighbors), winner=_p(winner), support=support_rows, ss=support_stride,
+         grad_out=_p(grad_out), grad_kernel=_p(grad_kernel), grad_support=_p(grad_support))
     return grad_kernel, grad_support
 
 
@@ -269,8 +257,8 @@ def gather_max_forward(features: Tensor, flat_neighbors: Tensor, keep_winner: bo
     c = features.shape[1]
     out = features.new_empty(rows, c)
     winner = torch.empty(rows, c, dtype=torch.uint8) if keep_winner else None
-    _parallel(_fn("gather_max_forward", features.dtype), rows, rows * k * c, k, c, _p(features),
-              _p(flat_neighbors), _p(out), _p(winner))
+    _run("gather_max_forward", features.dtype, rows, rows * k * c, k=k, ch=c, features=_p(features),
+         idx=_p(flat_neighbors), out=_p(out), winner=_p(winner))
     return out, winner
 
 
@@ -278,15 +266,16 @@ def gather_max_backward(flat_neighbors: Tensor, winner: Tensor, grad_out: Tensor
     rows, k = flat_neighbors.shape
     c = grad_out.shape[1]
     grad = grad_out.new_zeros(num_source, c)
-    _parallel(_fn("gather_max_backward", grad_out.dtype), c, rows * c, rows, k, c, _p(flat_neighbors),
-              _p(winner), _p(grad_out), _p(grad))
+    _run("gather_max_backward", grad_out.dtype, c, rows * c, rows=rows, k=k, ch=c, idx=_p(flat_neighbors),
+         winner=_p(winner), grad_out=_p(grad_out), grad_features=_p(grad))
     return grad
 
 
 def gather_add_(out: Tensor, source: Tensor, index: Tensor) -> Tensor:
     """out (R, C) += source[index] (index (R,) int64 into the rows of source (M, C)), in place."""
     rows, c = out.shape
-    _parallel(_fn("gather_add", out.dtype), rows, rows * c, c, _p(out), _p(source), _p(index))
+    _check_dtype(out.dtype, source)
+    _run("gather_add", out.dtype, rows, rows * c, ch=c, out=_p(out), source=_p(source), index=_p(index))
     return out
 
 
@@ -298,9 +287,11 @@ def add_rows_(out: Tensor, upsampled: list[tuple[Tensor, Tensor]], per_object: T
     if len(upsampled) > 2:
         raise ValueError("add_rows_ takes at most two upsampled terms")
     (first, first_index), (second, second_index) = [*upsampled, (None, None), (None, None)][:2]
+    _check_dtype(out.dtype, first, second, per_object)
     stride = 0 if per_object is None or per_object.dim() == 1 else c
-    _parallel(_fn("add_rows", out.dtype), rows, rows * c, c, rows_per_object, _p(out), _p(first), _p(first_index),
-              _p(second), _p(second_index), _p(per_object), stride, int(relu))
+    _run("add_rows", out.dtype, rows, rows * c, ch=c, rows_per_object=rows_per_object, out=_p(out),
+         first=_p(first), first_index=_p(first_index), second=_p(second), second_index=_p(second_index),
+         per_object=_p(per_object), per_object_stride=stride, relu=int(relu))
     return out
 
 
@@ -308,10 +299,11 @@ def knn_select(gram: Tensor, row_norm: Tensor, col_term: Tensor, k: int, exclude
     """Float64 (C, N, M) inner products, (C, N) row norms, (C, M) column terms → (C, N, k) indices
     of the k smallest fma(-2, G, |x|² + c), ascending (see knn.c)."""
     clouds, n, m = gram.shape
+    _check_dtype(torch.float64, gram, row_norm, col_term)
     gram, row_norm, col_term = gram.contiguous(), row_norm.contiguous(), col_term.contiguous()
     out = torch.empty(clouds, n, k, dtype=torch.long)
-    _parallel(library().knn_select_f64, clouds * n, clouds * n * m, n, m, k, int(exclude_self),
-              _p(gram), _p(row_norm), _p(col_term), _p(out))
+    _run("knn_select_f64", None, clouds * n, clouds * n * m, n=n, m=m, k=k, exclude_self=int(exclude_self),
+         gram=_p(gram), row_norm=_p(row_norm), col_term=_p(col_term), out=_p(out))
     return out
 
 
@@ -321,8 +313,10 @@ def knn_select_points(x: Tensor, y_t: Tensor, row_norm: Tensor, col_term: Tensor
     inner products are formed inside the kernel, with no GEMM and no (N, M) matrix."""
     clouds, n, dim = x.shape
     m = y_t.shape[2]
+    _check_dtype(torch.float64, x, y_t, row_norm, col_term)
     x, y_t, row_norm, col_term = x.contiguous(), y_t.contiguous(), row_norm.contiguous(), col_term.contiguous()
     out = torch.empty(clouds, n, k, dtype=torch.long)
-    _parallel(library().knn_select_points_f64, clouds * n, clouds * n * m * dim, n, m, dim, k,
-              int(exclude_self), _p(x), _p(y_t), _p(row_norm), _p(col_term), _p(out))
+    _run("knn_select_points_f64", None, clouds * n, clouds * n * m * dim, n=n, m=m, dim=dim, k=k,
+         exclude_self=int(exclude_self), x=_p(x), y_t=_p(y_t), row_norm=_p(row_norm), col_term=_p(col_term),
+         out=_p(out))
     return out
