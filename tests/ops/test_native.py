@@ -1,5 +1,7 @@
 """The native-kernel loader: cached builds, and a clean fall-back when no build is possible."""
 
+import hashlib
+import os
 import warnings
 
 import pytest
@@ -83,3 +85,89 @@ def test_disabled_is_restored_after_an_error():
     with pytest.raises(KeyError), native.disabled():
         raise KeyError("x")
     assert native.supports(torch.zeros(3))
+
+
+def _pooled_max(seed: int = 0):
+    """A gather-max large enough to run on the pool at 2 threads: (inputs, result)."""
+    from hspose.ops.sparse_max import gather_max
+
+    g = torch.Generator().manual_seed(seed)
+    features = torch.randn(2, 1000, 32, generator=g)
+    idx = torch.randint(0, 1000, (2, 1000, 10), generator=g)
+    return (features, idx), gather_max(features, idx)
+
+
+def _forked_child(connection) -> None:
+    from hspose.ops.native import pool
+
+    torch.set_num_threads(2)
+    (features, idx), result = _pooled_max()
+    digest = hashlib.sha256(result.numpy().tobytes()).hexdigest()  # small: a pipe holds only ~64 KB
+    connection.send((digest, pool._owner_pid == os.getpid()))
+    connection.close()
+
+
+def test_a_forked_child_builds_its_own_pool():
+    """The parent's pool threads do not exist in a child: the child must not wait on them."""
+    if not native.available():
+        pytest.skip("no native build here")
+    import multiprocessing
+
+    from hspose.ops.native import pool
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        _, expected = _pooled_max()
+        assert pool._executor is not None  # the parent's pool exists, with its threads
+        context = multiprocessing.get_context("fork")
+        receiver, sender = context.Pipe(duplex=False)
+        child = context.Process(target=_forked_child, args=(sender,))
+        child.start()
+        sender.close()
+        ready = receiver.poll(120)  # a child stuck on the parent's pool never answers
+        answer = receiver.recv() if ready else None
+        if not ready:
+            child.kill()
+        child.join()
+        assert ready and child.exitcode == 0
+        result, own_pool = answer
+        assert own_pool and result == hashlib.sha256(expected.numpy().tobytes()).hexdigest()
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_pool_is_never_replaced_under_a_caller():
+    """A caller holding the pool can still submit after another call ran at a larger thread count."""
+    if not native.available():
+        pytest.skip("no native build here")
+    import threading
+
+    from hspose.ops.native import pool
+
+    before = torch.get_num_threads()
+    (features, idx), expected = _pooled_max()
+    try:
+        torch.set_num_threads(2)
+        held = pool.executor()
+        results, failures = [], []
+
+        def worker():
+            try:
+                for _ in range(5):
+                    results.append(_pooled_max()[1])
+            except Exception as error:  # reported below, with the main thread's outcome
+                failures.append(error)
+
+        thread = threading.Thread(target=worker)
+        thread.start()
+        for threads in (3, 1, 4, 2):
+            torch.set_num_threads(threads)
+            results.append(_pooled_max()[1])
+        thread.join()
+        assert not failures
+        assert held.submit(int, "7").result() == 7  # still open for work
+        assert pool.executor() is held
+        assert len(results) == 9 and all(torch.equal(r, expected) for r in results)
+    finally:
+        torch.set_num_threads(before)
