@@ -28,6 +28,7 @@ OBJECTS = [
     ("can", rotation_about([1, 0, 0.1], 1.8), (-0.05, -0.12, 0.90), (0.07, 0.12, 0.07)),
     ("mug", rotation_about([0.2, 1, 0.5], 0.7), (0.14, -0.13, 0.85), (0.12, 0.09, 0.09)),
 ]
+CATEGORIES = [o[0] for o in OBJECTS]  # the objects' category names, in order
 
 
 def render_boxes(objects=OBJECTS, K=None, height=480, width=640):
@@ -53,6 +54,15 @@ def render_boxes(objects=OBJECTS, K=None, height=480, width=640):
     depth_mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).astype(np.uint16)
     masks = owner[None] == np.arange(len(objects))[:, None, None]
     return depth_mm, masks
+
+
+def instance_id_image(masks, ids, background=255):
+    """(H, W) uint8 instance-id image, as a NOCS ``_mask.png`` holds it: ``ids[i]`` where ``masks[i]``."""
+    masks = np.asarray(masks, dtype=bool)
+    image = np.full(masks.shape[1:], background, np.uint8)
+    for mask, instance in zip(masks, ids, strict=True):
+        image[mask] = instance
+    return image
 
 
 def small_model(preset="D0", seed=0):
