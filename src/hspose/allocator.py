@@ -10,8 +10,8 @@ speed tables in docs/performance.md: against the re-implementation of the offici
 batch-32 inference 7.15x with it and 5.72x without, the D0 training step 4.92x and 4.51x).
 
 The cost is that the process keeps its peak heap mapped after the peak has passed. The command line
-and the ``engine.train.train`` driver call :func:`retain_freed_memory`; the library (importing it,
-constructing a ``PoseEstimator``) never does, so a program embedding hspose calls it itself when it
+calls :func:`retain_freed_memory`; the library (importing it, constructing a ``PoseEstimator`` or a
+``Trainer``, calling ``engine.train.train``) never does, so a program embedding hspose calls it itself when it
 wants the same (see :mod:`hspose.process`). Set ``HSPOSE_RETAIN_MEMORY=0`` to keep the C library's
 defaults. Elsewhere (non-glibc) it does nothing.
 """

@@ -19,9 +19,13 @@ def run(args) -> int:
 
     from hspose.config import load_config
     from hspose.engine.faults import TrainingFault
-    from hspose.engine.train import train
+    from hspose.engine.train import train, training_threads
+    from hspose.process import configure_process
 
     config = load_config(args.config, args.overrides)
+    # The command owns its process: train.threads (else the cores left to the loader workers) and
+    # heap retention; the library's train() and Trainer change neither.
+    configure_process(threads=training_threads(config))
     try:
         result = train(config, resume=args.resume, force=args.force)
     except TrainingFault as fault:  # a killed worker: one line saying which and how to resume

@@ -233,12 +233,15 @@ def _demo_config(config_path, data_dir: Path, train_dir: Path, overrides, valida
 def _train(config, train_dir: Path, start: float):
     """Train (or resume) to ``train.steps``. Returns (trainer or None when already trained, the time
     by part), or None when training was interrupted."""
-    from hspose.engine.train import Trainer, latest_checkpoint
+    import torch
+
+    from hspose.engine.train import Trainer, latest_checkpoint, training_threads
 
     last = latest_checkpoint(train_dir)
     if last is not None and last.name == f"step_{config.train.steps:07d}.pt":
         log.info("already trained: %s", last)
         return None, {}
+    torch.set_num_threads(training_threads(config))  # the demo is an entry point: as `hspose train` sets it
     trainer = Trainer(config, resume=True)
     hook_seconds: dict[str, float] = {}
     trainer.register_hooks([TimedHook(hook, hook_seconds) for hook in trainer.build_hooks()])
@@ -334,7 +337,9 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     (:func:`hold_out_scenes`), draws the learning curve on them and scores every held-out object
     instead of the test frames (``eval/validation.md``): the mode recipes are chosen in.
     Returns the report's path, or None when training was interrupted (SIGINT/SIGTERM)."""
-    from hspose.engine.train import Trainer, _stop_log_file, latest_checkpoint
+    import torch
+
+    from hspose.engine.train import Trainer, _stop_log_file, latest_checkpoint, training_threads
     from hspose.evaluation.report import write_report
     from hspose.prepare import prepare
     from hspose.synth import generate_dataset
@@ -362,6 +367,7 @@ def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None =
     checkpoint = latest_checkpoint(train_dir)
     if validate:  # the test frames are not scored: the recipe is judged on the held-out training scenes only
         if trainer is None:  # trained by an earlier run: the newest checkpoint, as the trainer resumes it
+            torch.set_num_threads(training_threads(config))
             trainer = Trainer(config, resume=True)
             _stop_log_file(trainer)
         return _validation_report(trainer, eval_dir, timings, training_parts)

@@ -14,30 +14,25 @@ the sample positions and rank 0 alone writes checkpoints and logs.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
-import random
 import re
 import sys
 import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader
 
-from hspose.allocator import retain_freed_memory
-from hspose.categories import symmetry_flags
-from hspose.checkpoint import load_checkpoint, save_checkpoint
+from hspose.checkpoint import save_checkpoint
 from hspose.config import ExperimentConfig, config_to_dict, model_config, save_config
 from hspose.data.augment import Augmenter
-from hspose.data.datasets import MixedDataset, MixedSourceSampler, PoseDataset
+from hspose.data.datasets import MixedDataset
 from hspose.engine.distributed import DistributedContext, process_group
-from hspose.engine.faults import SkipUnreadable, collate_with_skips, worker_death
+from hspose.engine.faults import worker_death
 from hspose.engine.hooks import (
     HookBase,
     LearningCurve,
@@ -52,43 +47,20 @@ from hspose.engine.hooks import (
 )
 from hspose.engine.optim import build_optimizer, parameter_groups
 from hspose.engine.precise_bn import batch_norms, recompute_batch_norm
-from hspose.engine.rng_state import capture_rng, restore_rng
-from hspose.engine.run_folder import (
-    RunFolder,
-    RunLog,
-    claim_run_folder,
-    git_revision,
-    latest_checkpoint,
-    newest_intact_checkpoint,
-)
+from hspose.engine.reproducibility import deterministic_kernels, seed_globals
+from hspose.engine.run_folder import RunFolder, RunLog, claim_run_folder, git_revision, latest_checkpoint
 from hspose.engine.sampling import RankSampler
 from hspose.engine.schedule import build_scheduler
+from hspose.engine.train_state import restore_training_state, resume_latest, training_state
+from hspose.engine.training_data import TrainingData, build_datasets, held_out_dataset, training_axes
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
 from hspose.structures import PoseSample, collate
 
-__all__ = ["Trainer", "train", "build_datasets", "git_revision", "latest_checkpoint", "collate", "training_axes"]
+__all__ = ["Trainer", "train", "training_threads", "build_datasets", "git_revision", "latest_checkpoint", "collate",
+           "training_axes"]
 
 log = logging.getLogger("hspose.train")
-
-
-def build_datasets(config: ExperimentConfig) -> tuple[MixedDataset, list[float]]:
-    """The training sources of ``data.sources`` and their sampling probabilities."""
-    d = config.data
-    sources = list(d.sources)
-    if not sources or any(s not in ("Real", "CAMERA") for s in sources):
-        raise ValueError(f"data.sources must be a non-empty list of 'Real' / 'CAMERA', got {sources}")
-    datasets = [PoseDataset(d.root, source, "train", num_points=d.num_points, seed=config.seed + i,
-                            min_points=d.min_points, mean_size_source=d.mean_size_source,
-                            handle_visibility=d.handle_visibility, mask_noise_p=d.mask_noise_p,
-                            camera_depth=d.camera_depth,
-                            list_file=Path(d.root) / d.train_list if d.train_list and source == "Real" else None)
-                for i, source in enumerate(sources)]
-    if len(sources) == 1:
-        probabilities = [1.0]
-    else:
-        probabilities = [d.camera_fraction if s == "CAMERA" else 1.0 - d.camera_fraction for s in sources]
-    return MixedDataset(datasets), probabilities
 
 
 _collate = collate  # the earlier private names
@@ -99,20 +71,15 @@ def _to_device(batch: PoseSample, device: torch.device) -> PoseSample:
     return PoseSample(*(t.to(device, non_blocking=True) for t in batch))
 
 
-@contextlib.contextmanager
-def _deterministic_kernels(enabled: bool, device: torch.device):
-    """``torch.use_deterministic_algorithms(enabled)`` for the block, then the previous setting.
+_deterministic_kernels = deterministic_kernels  # the earlier private name
 
-    On CUDA an op without a deterministic kernel warns instead of failing (bit-exact GPU training
-    also needs CUBLAS_WORKSPACE_CONFIG, which the user sets before start-up).
-    """
-    previous, previous_warn = torch.are_deterministic_algorithms_enabled(), \
-        torch.is_deterministic_algorithms_warn_only_enabled()
-    torch.use_deterministic_algorithms(enabled, warn_only=device.type == "cuda")
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
+
+def training_threads(config: ExperimentConfig) -> int:
+    """The torch thread count ``hspose train`` sets for the process: ``train.threads``, else the
+    cores left after the loader workers. The library never sets it (``Trainer`` runs at whatever
+    count the process has); a program that wants the command's setting calls
+    ``hspose.process.configure_process(threads=training_threads(config))`` before training."""
+    return config.train.threads or max(1, (os.cpu_count() or 2) - config.data.workers)
 
 
 class Trainer:
@@ -125,22 +92,18 @@ class Trainer:
         self.distributed, self.rank, self.world = self.context.distributed, self.context.rank, self.context.world
         self.is_main, self.device = self.context.is_main, self.context.device
         device = self.device
-        threads = config.train.threads or max(1, (os.cpu_count() or 2) - config.data.workers)
-        torch.set_num_threads(threads)
         self.out_dir = Path(config.train.out_dir)
         self._stop_signal: int | None = None
         self.hooks: list[HookBase] = []
         self.writer = None  # a TensorBoard SummaryWriter while the TensorBoardWriter hook runs
         self.last_values: dict[str, float] = {}
         self.samples_per_s = self.data_fraction = self.data_time = 0.0
-        self._datasets: tuple[MixedDataset, list[float]] | None = None
+        self.data = TrainingData(config, self.rank, self.world, device)
         self.run_log = RunLog()  # out_dir/train.log, from the claim of the folder on
         self.run_folder: RunFolder | None = None
 
         seed = config.seed + self.rank
-        random.seed(seed)
-        np.random.seed(seed % 2**32)
-        torch.manual_seed(seed)
+        seed_globals(seed)
         self.model = self.build_model().to(device)
         self.criterion = HSPoseCriterion(LossWeights(**config.loss.weights),
                                          official_plane_offset=config.loss.official_plane_offset)
@@ -187,23 +150,9 @@ class Trainer:
         return build_optimizer(groups, lr=o.lr, betas=tuple(o.betas), lookahead_steps=o.lookahead_steps,
                                lookahead_alpha=o.lookahead_alpha, gradient_centralization=o.gradient_centralization)
 
-    # ------------------------------------------------------------------ state
+    # ------------------------------------------------------------------ state (engine.train_state)
     def state(self) -> dict:
-        return {
-            "model_config": self.model.config.to_dict(),
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
-            "scaler": self.scaler.state_dict() if self.scaler else None,
-            "step": self.step,
-            "skipped_steps": self.skipped_steps,
-            "skipped_samples": self.skipped_samples,
-            "rng": capture_rng(self.augment_generator, self.pool_generator),
-            "config": config_to_dict(self.config),
-            "seed": self.config.seed,
-            "git_revision": git_revision(),
-            "world_size": self.world,
-        }
+        return training_state(self)
 
     def save(self) -> Path | None:
         if not self.is_main:
@@ -213,66 +162,29 @@ class Trainer:
         return path
 
     def _resume_latest(self) -> None:
-        """Resume from the newest checkpoint that loads; a damaged one is reported and skipped."""
-        found = newest_intact_checkpoint(self.out_dir)
-        if found is None:
-            log.info("no checkpoint in %s: starting from scratch", self.out_dir)
-            return
-        self.load(*found)
+        resume_latest(self)
 
     def load(self, path: Path, data: dict | None = None) -> None:
         """Restore the training state of checkpoint ``path`` (``data``: its already-read contents)."""
-        data = load_checkpoint(path) if data is None else data
-        for key in ("optimizer", "scheduler", "step", "rng"):
-            if key not in data:
-                raise ValueError(f"{path} is not a training checkpoint (no {key!r}); it cannot be resumed")
-        if data["model_config"] != self.model.config.to_dict():
-            raise ValueError(f"{path} was trained with another model configuration; cannot resume")
-        self.model.load_state_dict(data["model"])
-        self.optimizer.load_state_dict(data["optimizer"])
-        self.scheduler.load_state_dict(data["scheduler"])
-        if self.scaler and data.get("scaler"):
-            self.scaler.load_state_dict(data["scaler"])
-        self.step, self.skipped_steps = int(data["step"]), int(data.get("skipped_steps", 0))
-        self.skipped_samples = int(data.get("skipped_samples", 0))
-        restore_rng(data["rng"], self.augment_generator, self.pool_generator)
-        log.info("resumed from %s at step %d", path, self.step)
+        restore_training_state(self, path, data)
 
-    # ------------------------------------------------------------------ data
+    # ------------------------------------------------------------------ data (engine.training_data)
     def datasets(self) -> tuple[MixedDataset, list[float]]:
         """The training sources, built once (building the index reads every label file)."""
-        if self._datasets is None:
-            self._datasets = build_datasets(self.config)
-        return self._datasets
-
-    def _data_loader(self, sampler: Sampler[int], seed_offset: int, skipping: bool = True) -> DataLoader:
-        """Batches of ``sampler``'s items; ``skipping``: (samples, names of the unreadable items
-        replaced for them) (:mod:`hspose.engine.faults`), else the samples alone."""
-        dataset, _ = self.datasets()
-        workers = self.config.data.workers
-        # Its own generator: creating an iterator draws a base seed, which must not come from the
-        # global RNG that dropout uses (a resumed run creates its iterator at another point).
-        generator = torch.Generator().manual_seed(self.config.seed + seed_offset)
-        source = SkipUnreadable(dataset, dataset.item_name) if skipping else dataset
-        return DataLoader(source, batch_size=self.config.train.batch_size, sampler=sampler, num_workers=workers,
-                          collate_fn=collate_with_skips if skipping else collate, generator=generator,
-                          pin_memory=self.device.type == "cuda", prefetch_factor=4 if workers else None,
-                          drop_last=True)
+        return self.data.datasets()
 
     def loader(self, skipping: bool = False) -> DataLoader:
         """Training batches from the current step on: this rank's share of the sample positions
         (``skipping``: as the loop reads them, with the unreadable items replaced and named)."""
-        dataset, probabilities = self.datasets()
-        batch = self.config.train.batch_size
-        total_positions = self.config.train.steps * self.world * batch
-        base = MixedSourceSampler(dataset.sizes, probabilities, num_samples=total_positions, seed=self.config.seed)
-        self.sampler = RankSampler(base, batch, self.rank, self.world, self.step, self.config.train.steps)
-        return self._data_loader(self.sampler, seed_offset=3 + self.rank, skipping=skipping)
+        return self.data.loader(self.step, skipping)
+
+    @property
+    def sampler(self) -> RankSampler | None:
+        return self.data.sampler
 
     def step_samples(self, step: int) -> list[str]:
         """The frames and instances this rank draws at ``step`` (for fault messages)."""
-        dataset, _ = self.datasets()
-        return [dataset.item_name(self.sampler.base.index_at(p)) for p in self.sampler.positions(step)]
+        return self.data.step_samples(step)
 
     def _reporting_skips(self, loader):
         for batch, skipped in loader:
@@ -289,7 +201,7 @@ class Trainer:
     # ------------------------------------------------------------------ one step
     def train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
         """Augment, forward, loss, backward, clip, step. Returns (named loss values, finite?)."""
-        with _deterministic_kernels(self.config.train.deterministic, self.device):
+        with deterministic_kernels(self.config.train.deterministic, self.device):
             return self._train_step(batch)
 
     def _train_step(self, batch: PoseSample) -> tuple[dict[str, float], bool]:
@@ -338,12 +250,7 @@ class Trainer:
         step draws: the sample positions past the end of training."""
         if num_batches <= 0 or not batch_norms(self.model):
             return
-        dataset, probabilities = self.datasets()
-        batch = self.config.train.batch_size
-        first = self.config.train.steps * self.world * batch
-        sampler = MixedSourceSampler(dataset.sizes, probabilities, num_samples=first + num_batches * batch,
-                                     seed=self.config.seed, start=first)
-        loader = self._data_loader(sampler, seed_offset=4)
+        loader = self.data.past_the_end_loader(num_batches)
         generator = torch.Generator().manual_seed(self.config.seed + 5)
         recompute_batch_norm(self.model, self._reporting_skips(loader), self.device, generator)
         log.info("BatchNorm statistics recomputed over %d batches", num_batches)
@@ -381,12 +288,8 @@ class Trainer:
 
     def build_learning_curve(self) -> LearningCurve:
         """Held-out errors on ``eval.curve_samples`` items of ``eval.curve_list`` (or the test list)."""
-        d, e = self.config.data, self.config.eval
-        split = "train" if e.curve_list else "test"
-        list_file = Path(d.root) / e.curve_list if e.curve_list else None
-        held_out = PoseDataset(d.root, "Real", split, num_points=d.num_points, seed=e.seed, min_points=d.min_points,
-                               mean_size_source=d.mean_size_source, handle_visibility=d.handle_visibility,
-                               mask_noise_p=0.0, list_file=list_file)
+        e = self.config.eval
+        held_out = held_out_dataset(self.config)
         dataset, _ = self.datasets()
         rotations, x_valid = training_axes(dataset)
         return LearningCurve(e.curve_every, held_out, e.curve_samples, constant_axes(rotations, x_valid),
@@ -469,25 +372,17 @@ class Trainer:
                 "interrupted": self._stop_signal is not None}
 
 
-def training_axes(dataset: MixedDataset) -> tuple[np.ndarray, np.ndarray]:
-    """(rotations (n, 3, 3), x-axis defined (n,)) of every training item, read from the index."""
-    rotations, valid = [], []
-    for part in dataset.datasets:
-        rotation, handle = part.index.rotation, part.index.handle
-        symmetric = np.array([symmetry_flags(int(c), bool(h))[0] > 0.5 for c, h in zip(part.categories, handle)],
-                             dtype=bool)
-        rotations.append(np.asarray(rotation, np.float64))
-        valid.append(~symmetric)
-    return np.concatenate(rotations), np.concatenate(valid)
-
-
 def train(config: ExperimentConfig, resume: str | Path | bool | None = None, force: bool = False) -> dict:
     """Train (or resume) one experiment; under ``torchrun`` this initialises the process group.
 
     A non-empty ``train.out_dir`` is refused unless ``resume`` (continue it) or ``force`` (move it
     aside to ``<out_dir>.previous-<time>``); the data root is checked before anything is written.
+
+    Process-wide settings stay the caller's: ``hspose train`` sets the thread count
+    (:func:`training_threads`) and the heap retention (:mod:`hspose.allocator`) before it calls
+    this; a program calls ``hspose.process.configure_process(threads=training_threads(config))``
+    for the same.
     """
-    retain_freed_memory()
     with process_group(config.train.device):
         return Trainer(config, resume=resume, force=force).run()
 
