@@ -17,9 +17,9 @@ configure_process(threads=2)   # heap retention (hspose.allocator) and torch.set
 - **Threads.** ``torch.set_num_threads`` is process-wide. :func:`torch_threads` sets it for one
   block and restores it afterwards (what ``PoseEstimator(threads=...)`` does around each forward).
   ``hspose train`` sets ``train.threads`` (else the cores left to the loader workers) for the whole
-  run; ``Trainer`` and ``engine.train.train`` leave the count alone, and a program that wants the
-  command's setting calls ``configure_process(threads=training_threads(config))``
-  (:func:`hspose.engine.train.training_threads`).
+  run; ``Trainer.run`` holds that count only while it runs (as :func:`torch_threads`), and a
+  program that wants the command's setting for the whole process calls
+  ``configure_process(threads=training_threads(config))`` (:func:`hspose.engine.train.training_threads`).
 - **Heap.** :func:`hspose.allocator.retain_freed_memory` keeps freed large blocks mapped.
 """
 

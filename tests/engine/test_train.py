@@ -212,3 +212,33 @@ def test_periodic_validation_and_tensorboard(synthetic_root, tmp_path):
     assert "validation at step 2" in log_text and "5°5cm" in log_text
     events = list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     assert events and events[0].stat().st_size > 0
+
+
+def test_the_trainer_leaves_the_thread_count_to_its_caller(synthetic_root, tmp_path):
+    """Trainer() changes no process-wide setting; run() computes at train.threads and restores the caller's."""
+    from hspose.engine.hooks import HookBase
+    from hspose.engine.train import training_threads
+
+    class Seen(HookBase):
+        def __init__(self):
+            self.threads = []
+
+        def after_step(self):
+            self.threads.append(torch.get_num_threads())
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        config = load_config(None, tiny_overrides(synthetic_root, tmp_path, 1, **{"train.threads": 1}))
+        assert training_threads(config) == 1
+        trainer = Trainer(config)
+        assert torch.get_num_threads() == 2
+        seen = Seen()
+        trainer.register_hooks(trainer.build_hooks() + [seen])
+        assert trainer.run()["step"] == 1
+        assert seen.threads == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    defaults = load_config(None, tiny_overrides(synthetic_root, tmp_path, 1, **{"train.threads": "null",
+                                                                                "data.workers": 1}))
+    assert training_threads(defaults) == max(1, (os.cpu_count() or 2) - 1)

@@ -55,6 +55,7 @@ from hspose.engine.train_state import restore_training_state, resume_latest, tra
 from hspose.engine.training_data import TrainingData, build_datasets, held_out_dataset, training_axes
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
+from hspose.process import torch_threads
 from hspose.structures import PoseSample, collate
 
 __all__ = ["Trainer", "train", "training_threads", "build_datasets", "git_revision", "latest_checkpoint", "collate",
@@ -75,10 +76,11 @@ _deterministic_kernels = deterministic_kernels  # the earlier private name
 
 
 def training_threads(config: ExperimentConfig) -> int:
-    """The torch thread count ``hspose train`` sets for the process: ``train.threads``, else the
-    cores left after the loader workers. The library never sets it (``Trainer`` runs at whatever
-    count the process has); a program that wants the command's setting calls
-    ``hspose.process.configure_process(threads=training_threads(config))`` before training."""
+    """The torch thread count of a training run: ``train.threads``, else the cores left after the
+    loader workers. ``hspose train`` sets it for its whole process; ``Trainer()`` changes nothing,
+    and :meth:`Trainer.run` holds it only while it runs (a step called outside ``run`` computes
+    at the caller's count); a program that wants the command's setting for the whole process
+    calls ``hspose.process.configure_process(threads=training_threads(config))``."""
     return config.train.threads or max(1, (os.cpu_count() or 2) - config.data.workers)
 
 
@@ -344,7 +346,16 @@ class Trainer:
             raise fault from None
 
     def run(self) -> dict:
-        """Train from the current step to ``train.steps`` (or until a stop request), running the hooks."""
+        """Train from the current step to ``train.steps`` (or until a stop request), running the hooks.
+
+        The run computes at :func:`training_threads` torch threads (``train.threads``, else the
+        cores left to the loader workers): torch's count is process-wide, so other threads of the
+        process see it too while ``run`` lasts; the caller's count is restored when it returns.
+        """
+        with torch_threads(training_threads(self.config)):
+            return self._run()
+
+    def _run(self) -> dict:
         try:
             self.claim_out_dir()
         except BaseException:
@@ -378,10 +389,10 @@ def train(config: ExperimentConfig, resume: str | Path | bool | None = None, for
     A non-empty ``train.out_dir`` is refused unless ``resume`` (continue it) or ``force`` (move it
     aside to ``<out_dir>.previous-<time>``); the data root is checked before anything is written.
 
-    Process-wide settings stay the caller's: ``hspose train`` sets the thread count
-    (:func:`training_threads`) and the heap retention (:mod:`hspose.allocator`) before it calls
-    this; a program calls ``hspose.process.configure_process(threads=training_threads(config))``
-    for the same.
+    Process-wide settings stay the caller's: the run holds :func:`training_threads` only while it
+    lasts (:meth:`Trainer.run`); ``hspose train`` sets that count and the heap retention
+    (:mod:`hspose.allocator`) for its whole process, and a program gets the same with
+    ``hspose.process.configure_process(threads=training_threads(config))``.
     """
     with process_group(config.train.device):
         return Trainer(config, resume=resume, force=force).run()
