@@ -161,10 +161,11 @@ def _enabled() -> bool:
 
 
 def supports(*tensors: Tensor | None) -> bool:
-    """Whether the native kernels can take these tensors (CPU, float32 or float64, not exporting,
-    not inside :func:`disabled`)."""
+    """Whether the native kernels can take these tensors (CPU, float32 or float64, built, not inside
+    :func:`disabled`). An export never reaches them: :func:`hspose.ops.paths.choose` picks the
+    export path first."""
     first = next(t for t in tensors if t is not None)
-    return (first.device.type == "cpu" and first.dtype in _SUFFIX and not torch.compiler.is_exporting()
+    return (first.device.type == "cpu" and first.dtype in _SUFFIX
             and all(t is None or (t.device.type == "cpu" and t.dtype == first.dtype) for t in tensors)
             and _enabled())
 
