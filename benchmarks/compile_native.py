@@ -22,12 +22,16 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads libgomp
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from collections import Counter  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from speed_common import load_average, machine_line  # noqa: E402
 
 from hspose import HSPose, HSPoseConfig  # noqa: E402
 from hspose.ops import native  # noqa: E402
@@ -75,8 +79,8 @@ def main(argv=None):
         out = model(p, c, neighbors=neighbors)
         return out.rotation, out.translation, out.size
 
-    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"{args.threads} threads; D0 {'full width' if args.full_width else 'narrow'}, batch {args.batch}, "
+    print(machine_line(args.threads, torch.device("cpu")))
+    print(f"torch {torch.__version__}; D0 {'full width' if args.full_width else 'narrow'}, batch {args.batch}, "
           f"{args.points} points")
     with torch.no_grad():
         torch._dynamo.reset()
@@ -107,7 +111,7 @@ def main(argv=None):
                 times[name].append(time.perf_counter() - start)
     eager, fast = (statistics.median(times[n]) * 1e3 for n in ("eager", "compiled"))
     print(f"wall ms per call (median of {args.calls} interleaved): eager {eager:.1f}, compiled {fast:.1f} "
-          f"(compiled/eager {fast / eager:.2f})")
+          f"(compiled/eager {fast / eager:.2f}); load average after: {load_average()}")
 
 
 if __name__ == "__main__":
