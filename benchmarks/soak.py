@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -31,6 +30,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from speed_common import cpu_model, load_average  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MASKS_ENV = "HSPOSE_SOAK_MASKS"
@@ -63,6 +65,19 @@ def _rss_kib(pid: int) -> int:
     return total
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of ``pid`` and of its children (DataLoader workers), seconds."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for p in [pid, *_children(pid)]:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime (fields 14 and 15 of stat)
+    return total
+
+
 def _children(pid: int) -> list[int]:
     try:
         return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
@@ -71,18 +86,19 @@ def _children(pid: int) -> list[int]:
 
 
 def _watch(command: list[str], progress, every: float, env: dict, log_path: Path) -> dict:
-    """Run ``command``, sampling (seconds, RSS MiB, progress count) until it exits."""
+    """Run ``command``, sampling (seconds, RSS MiB, CPU seconds, progress count) until it exits."""
     samples = []
     with open(log_path, "w") as log:
         proc = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         start = time.perf_counter()
         while proc.poll() is None:
-            samples.append((time.perf_counter() - start, _rss_kib(proc.pid) / 1024, progress()))
+            samples.append((time.perf_counter() - start, _rss_kib(proc.pid) / 1024, _cpu_seconds(proc.pid),
+                            progress()))
             time.sleep(every)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(command[:4])}… failed with {proc.returncode}; see {log_path}")
     return {"seconds": [s[0] for s in samples], "rss_mib": [s[1] for s in samples],
-            "count": [s[2] for s in samples]}
+            "cpu_seconds": [s[2] for s in samples], "count": [s[3] for s in samples]}
 
 
 def _line_count(path: Path) -> int:
@@ -103,21 +119,27 @@ def _last_step(path: Path) -> int:
 
 def analyse(run: dict, warmup: float) -> dict:
     """Memory growth and throughput spread after the warm-up (see the module docstring)."""
-    t, rss, count = (np.asarray(run[k], float) for k in ("seconds", "rss_mib", "count"))
+    t, rss, cpu, count = (np.asarray(run[k], float) for k in ("seconds", "rss_mib", "cpu_seconds", "count"))
     started = count > 0
-    t, rss, count = t[started], rss[started], count[started]
+    t, rss, cpu, count = t[started], rss[started], cpu[started], count[started]
     if len(t) < 20:
         raise SystemExit("too few samples after start-up: run longer or sample more often (--every)")
     done = count[-1]
     keep = count >= warmup * done
-    t, rss, count = t[keep], rss[keep], count[keep]
+    t, rss, cpu, count = t[keep], rss[keep], cpu[keep], count[keep]
     tenths = np.array_split(np.arange(len(t)), 10)
     first, last = np.median(rss[tenths[0]]), np.median(rss[tenths[-1]])
     rates = [(count[i[-1]] - count[i[0]]) / max(t[i[-1]] - t[i[0]], 1e-9) for i in tenths if len(i) > 1]
     median_rate = float(np.median(rates))
     spread = float(max(abs(r - median_rate) for r in rates) / median_rate) if median_rate > 0 else float("inf")
+    # Work per CPU second, beside the wall-clock rate: on a shared machine a neighbour's load moves
+    # the wall rate, while a slow-down of the program itself (a growing list, a leak) moves both.
+    cpu_rates = [(count[i[-1]] - count[i[0]]) / max(cpu[i[-1]] - cpu[i[0]], 1e-9) for i in tenths if len(i) > 1]
+    cpu_median = float(np.median(cpu_rates))
+    cpu_spread = float(max(abs(r - cpu_median) for r in cpu_rates) / cpu_median) if cpu_median > 0 else float("inf")
     return {"rss_first_mib": float(first), "rss_last_mib": float(last), "rss_growth": float(last / first - 1),
             "rate_median": median_rate, "rate_spread": spread, "rates": [float(r) for r in rates],
+            "cpu_rate_median": cpu_median, "cpu_rate_spread": cpu_spread,
             "memory_ok": bool(last / first - 1 <= 0.05), "throughput_ok": bool(spread <= 0.10)}
 
 
@@ -198,6 +220,7 @@ def main() -> int:
 
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(ROOT / "src")}
     python = [sys.executable, "-m", "hspose.cli"]
+    load_before = load_average()
     with tempfile.TemporaryDirectory(prefix="hspose-soak-") as tmp:
         work = Path(tmp)
         root = _prepare_data(work, train_frames=40, test_frames=10)
@@ -216,7 +239,7 @@ def main() -> int:
              "eval.curve_every=0", "--set", "train.tensorboard=false", "--set", "train.precise_bn_batches=0"],
             lambda: _last_step(run_dir / "metrics.jsonl"), args.every, env, work / "train.log")
     results = {name: analyse(run, args.warmup) for name, run in runs.items()}
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}"
+    machine = f"{cpu_model()}, {os.cpu_count()} CPUs, load average before {load_before}, after {load_average()}"
     title = (f"benchmarks/soak.py: predict --stream {args.frames} frames (D0, fixed masks), train {args.steps} demo "
              f"steps; {machine}")
     for name, r in results.items():
@@ -224,7 +247,9 @@ def main() -> int:
         print(f"{name}: memory {r['rss_first_mib']:.0f} -> {r['rss_last_mib']:.0f} MiB "
               f"({r['rss_growth'] * 100:+.1f} %, {'ok' if r['memory_ok'] else 'over 5 %'}); "
               f"{r['rate_median']:.2f} {unit}, tenths within "
-              f"{r['rate_spread'] * 100:.1f} % ({'ok' if r['throughput_ok'] else 'over 10 %'})")
+              f"{r['rate_spread'] * 100:.1f} % ({'ok' if r['throughput_ok'] else 'over 10 %'}); "
+              f"{r['cpu_rate_median']:.3f} {unit.split('/')[0]} per CPU second, tenths within "
+              f"{r['cpu_rate_spread'] * 100:.1f} %")
     print(title)
     _plot(runs, results, args.plot, title)
     print(f"plot: {args.plot}")

@@ -40,6 +40,28 @@ def test_every_parameter_gets_a_gradient(preset):
     assert not zero
 
 
+def test_training_branch_widths_are_configurable_and_default_to_the_official():
+    default = HSPose(HSPoseConfig.preset("D0", encoder_channels=(8, 8, 16, 16, 16), head_hidden=(16, 8, 8)))
+    assert [lin.out_features for lin in default.point_mlp.linears] == [512, 512, 256]
+    assert default.recon_head.mlp.linears[0].out_features == 128
+    assert [lin.out_features for lin in default.box_face_head.mlp.linears] == [512, 256, 128]
+    config = HSPoseConfig.preset("D0", encoder_channels=(8, 8, 16, 16, 16), head_hidden=(16, 8, 8),
+                                 reconstruction_hidden=(24, 20, 12), box_face_hidden=(14, 10, 6))
+    model = HSPose(config).train()
+    assert [lin.out_features for lin in model.point_mlp.linears] == [24, 20, 12]
+    assert model.recon_head.mlp.linears[0].in_features == 12 and model.recon_head.mlp.linears[0].out_features == 6
+    assert [lin.out_features for lin in model.box_face_head.mlp.linears] == [14, 10, 6]
+    # the head-only parameters are unchanged by the training-branch widths
+    heads = {n: p.shape for n, p in default.named_parameters() if not n.startswith(("point_mlp", "recon_head", "box"))}
+    assert heads == {n: p.shape for n, p in model.named_parameters() if not n.startswith(("point_mlp", "recon_head", "box"))}
+    out = model(cloud(4, 256), torch.tensor([0, 2, 4, 5]), generator=torch.Generator().manual_seed(0))
+    assert out.aux.recon.shape == (4, 256, 3) and out.aux.face_normal.shape == (4, 256, 6, 3)
+    assert out.aux.face_distance.shape == out.aux.face_confidence.shape == (4, 256, 6)
+    sum(t.square().mean() for t in out.aux).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for n, p in model.named_parameters()
+               if n.startswith(("point_mlp", "recon_head", "box_face_head")))
+
+
 @pytest.mark.parametrize("batch", [1, 3])
 def test_output_shapes_and_properties(batch):
     model = HSPose(HSPoseConfig.preset("E0")).eval()

@@ -47,6 +47,12 @@ class HSPoseConfig:
     pool_neighbors: int = 4
     head_hidden: tuple[int, int, int] = (1024, 256, 256)
     head_dropout: float = 0.2
+    # GPV-Pose's training-only branches (docs/design.md): the per-point MLP shared by the shape
+    # reconstruction and box-face voting heads, and the box-face head's own hidden layers. The
+    # defaults are the official widths; they are not narrowed with encoder_channels, so a narrow
+    # network (the demo's) otherwise spends about a third of its training step in them.
+    reconstruction_hidden: tuple[int, int, int] = (512, 512, 256)
+    box_face_hidden: tuple[int, int, int] = (512, 256, 128)
     mean_size_source: str = "real"        # "real" (REAL275, CAMERA+Real) or "camera" (CAMERA-only)
 
     @property
@@ -134,9 +140,10 @@ class HSPose(nn.Module):
             self.ts_head.conv4.weight.mul_(0.01)
             self.ts_head.conv4.bias.zero_()
         # Training-only branches: always built, so train and eval share one set of parameters.
-        self.point_mlp = PointMLP(feat, (512, 512, 256))
-        self.recon_head = ReconstructionHead(256, 128)
-        self.box_face_head = BoxFaceHead(config.encoder_channels[-1], 256)
+        reconstruction = config.reconstruction_hidden[-1]
+        self.point_mlp = PointMLP(feat, config.reconstruction_hidden)
+        self.recon_head = ReconstructionHead(reconstruction, reconstruction // 2)
+        self.box_face_head = BoxFaceHead(config.encoder_channels[-1], reconstruction, config.box_face_hidden)
         self.register_buffer("mean_size", torch.from_numpy(mean_size_table(config.mean_size_source)),
                              persistent=False)
         symmetric = torch.zeros(config.num_categories, dtype=torch.bool)
