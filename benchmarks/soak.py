@@ -234,7 +234,7 @@ def main() -> int:
         run_dir = work / "train"
         runs["train"] = _watch(
             [*python, "train", str(ROOT / "configs" / "synthetic_demo.yaml"), "--set", f"data.root={root}",
-             "--set", f"train.out_dir={run_dir}", "--set", f"train.steps={args.steps}", "--set", "train.log_every=10",
+             "--set", f"train.out_dir={run_dir}", "--set", f"train.steps={args.steps}", "--set", "train.log_every=1",
              "--set", f"train.checkpoint_every={max(args.steps // 5, 1)}", "--set", "eval.every=0", "--set",
              "eval.curve_every=0", "--set", "train.tensorboard=false", "--set", "train.precise_bn_batches=0"],
             lambda: _last_step(run_dir / "metrics.jsonl"), args.every, env, work / "train.log")
