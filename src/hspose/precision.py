@@ -28,7 +28,7 @@ Why not ``torch.autocast``: it returns bfloat16 from each product, so every memo
 after it (BatchNorm, ReLU, the graph-convolution maxima, the gathers) runs in bfloat16, off the
 float32 native kernels, and its matrix-product list also covers the rotation assembly's ``@``.
 ``benchmarks/bench_predict.py`` measures both side by side (docs/performance.md, "Reduced
-precision (bf16)"): a D0 frame of 5 objects took 0.68x its float32 time this way and 0.81x with
+precision (bf16)"): a D0 frame of 5 objects took 0.68-0.71x its float32 time this way and 0.81x with
 autocast around the whole forward, on a 2-core AVX-512 BF16 CPU.
 """
 
