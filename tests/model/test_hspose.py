@@ -52,14 +52,15 @@ def test_training_branch_widths_are_configurable_and_default_to_the_official():
     assert model.recon_head.mlp.linears[0].in_features == 12 and model.recon_head.mlp.linears[0].out_features == 6
     assert [lin.out_features for lin in model.box_face_head.mlp.linears] == [14, 10, 6]
     # the head-only parameters are unchanged by the training-branch widths
-    heads = {n: p.shape for n, p in default.named_parameters() if not n.startswith(("point_mlp", "recon_head", "box"))}
-    assert heads == {n: p.shape for n, p in model.named_parameters() if not n.startswith(("point_mlp", "recon_head", "box"))}
+    branches = ("point_mlp", "recon_head", "box_face_head")
+    heads = {n: p.shape for n, p in default.named_parameters() if not n.startswith(branches)}
+    assert heads == {n: p.shape for n, p in model.named_parameters() if not n.startswith(branches)}
     out = model(cloud(4, 256), torch.tensor([0, 2, 4, 5]), generator=torch.Generator().manual_seed(0))
     assert out.aux.recon.shape == (4, 256, 3) and out.aux.face_normal.shape == (4, 256, 6, 3)
     assert out.aux.face_distance.shape == out.aux.face_confidence.shape == (4, 256, 6)
     sum(t.square().mean() for t in out.aux).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for n, p in model.named_parameters()
-               if n.startswith(("point_mlp", "recon_head", "box_face_head")))
+               if n.startswith(branches))
 
 
 @pytest.mark.parametrize("batch", [1, 3])
