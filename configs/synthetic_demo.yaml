@@ -20,9 +20,9 @@
 #   training-only branches are not narrowed with encoder_channels, and at the official widths
 #   they took more than half of this network's training step (0.53 s against 0.22 s per step,
 #   interleaved in one process).
-# - train.steps 2400: what the budget affords. Per step ~0.20 s on a quiet 2-core machine; with
-#   make setup ~60 s, synth ~22 s, prepare ~22 s and evaluation ~10 s, training ~8.5 min keeps the
-#   fresh-clone `make demo` near 11 minutes (docs/demo.md has the measured breakdown).
+# - train.steps 2400: what the budget affords (13 minutes on a 2-core machine, so that one 1.5x
+#   slower stays under 20). A fresh-clone `make demo` took 9 min 25 s on a quiet 2-core machine,
+#   0.19 s per step (docs/demo.md has the measured breakdown).
 # Chosen on the validation split (`hspose demo --validate`: trained without every 5th training
 # scene, scored on those scenes' 365 objects; the test frames are never scored there). Held-out
 # median y axis / x axis / translation (constant predictor: 12.0° / 87.4°):
