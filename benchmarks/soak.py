@@ -65,17 +65,20 @@ def _rss_kib(pid: int) -> int:
     return total
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of ``pid`` and of its children (DataLoader workers), seconds."""
+def _cpu_seconds(pid: int, seen: dict[int, float]) -> float:
+    """User + system CPU time of ``pid`` and of every child seen so far (DataLoader workers), seconds.
+
+    ``seen`` keeps each process's last reading, so a worker that exits still counts what it used
+    (summing only the living ones would make the total drop when a worker ends).
+    """
     ticks = os.sysconf("SC_CLK_TCK")
-    total = 0.0
     for p in [pid, *_children(pid)]:
         try:
             fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime (fields 14 and 15 of stat)
-    return total
+        seen[p] = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime (fields 14 and 15 of stat)
+    return sum(seen.values())
 
 
 def _children(pid: int) -> list[int]:
@@ -91,8 +94,9 @@ def _watch(command: list[str], progress, every: float, env: dict, log_path: Path
     with open(log_path, "w") as log:
         proc = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         start = time.perf_counter()
+        cpu_seen: dict[int, float] = {}
         while proc.poll() is None:
-            samples.append((time.perf_counter() - start, _rss_kib(proc.pid) / 1024, _cpu_seconds(proc.pid),
+            samples.append((time.perf_counter() - start, _rss_kib(proc.pid) / 1024, _cpu_seconds(proc.pid, cpu_seen),
                             progress()))
             time.sleep(every)
     if proc.returncode != 0:
