@@ -82,3 +82,13 @@ def saved_small_model(folder, preset="D0", seed=3):
     model = small_model(preset, seed)
     path = save_checkpoint(folder / "model.pt", {"model_config": model.config.to_dict(), "model": model.state_dict()})
     return model, path
+
+
+def write_frame_files(folder, scene):
+    """Write a small checkpoint, the scene's depth.png and its mask.png into ``folder``: (folder, checkpoint, model)."""
+    from PIL import Image
+
+    model, checkpoint = saved_small_model(folder)
+    Image.fromarray(scene["depth"]).save(folder / "depth.png")
+    Image.fromarray(instance_id_image(scene["masks"], range(1, len(scene["masks"]) + 1))).save(folder / "mask.png")
+    return folder, checkpoint, model

@@ -5,8 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from inference_helpers import CATEGORIES, instance_id_image, saved_small_model, small_model
-from PIL import Image
+from inference_helpers import CATEGORIES, small_model, write_frame_files
 
 import hspose.precision as precision
 from hspose.cli import main
@@ -124,11 +123,7 @@ def test_emulated_cpu_warns_and_runs(scene, monkeypatch, caplog):
 
 @pytest.fixture(scope="module")
 def frame_files(tmp_path_factory, scene):
-    folder = tmp_path_factory.mktemp("predict_precision")
-    model, checkpoint = saved_small_model(folder)
-    Image.fromarray(scene["depth"]).save(folder / "depth.png")
-    Image.fromarray(instance_id_image(scene["masks"], range(1, len(scene["masks"]) + 1))).save(folder / "mask.png")
-    return folder, checkpoint, model
+    return write_frame_files(tmp_path_factory.mktemp("predict_precision"), scene)
 
 
 def _predict(folder, checkpoint, *extra):

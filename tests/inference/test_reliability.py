@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from inference_helpers import CATEGORIES, instance_id_image, saved_small_model
+from inference_helpers import CATEGORIES, write_frame_files
 from PIL import Image
 
 from hspose.cli import main
@@ -19,11 +19,7 @@ from hspose.inference import PoseEstimator
 
 @pytest.fixture(scope="module")
 def frame(tmp_path_factory, scene):
-    folder = tmp_path_factory.mktemp("reliability")
-    model, checkpoint = saved_small_model(folder)
-    Image.fromarray(scene["depth"]).save(folder / "depth.png")
-    Image.fromarray(instance_id_image(scene["masks"], range(1, len(scene["masks"]) + 1))).save(folder / "mask.png")
-    return folder, checkpoint, model
+    return write_frame_files(tmp_path_factory.mktemp("reliability"), scene)
 
 
 def predict(frame, *extra, depth=None, checkpoint=None):
