@@ -9,7 +9,7 @@ import pytest
 import torch
 from engine_helpers import kill_run, paused_train_cmd, tiny_overrides, wait_for
 
-from hspose.checkpoint import load_checkpoint
+from hspose.checkpoint import load_checkpoint, save_checkpoint
 from hspose.config import load_config
 from hspose.engine.train import Trainer, latest_checkpoint, train
 
@@ -108,6 +108,23 @@ def test_resume_refuses_another_model(synthetic_root, tmp_path):
     other = tiny_overrides(synthetic_root, tmp_path, 4, **{"model.preset": "A0"})
     with pytest.raises(ValueError, match="another model configuration"):
         Trainer(load_config(None, other), resume=True)
+
+
+def test_resume_of_a_checkpoint_written_before_the_training_branch_widths_were_recorded(synthetic_root, tmp_path):
+    # checkpoints from before HSPoseConfig had reconstruction_hidden / box_face_hidden lack the keys;
+    # they hold the defaults, so they resume
+    train(load_config(None, tiny_overrides(synthetic_root, tmp_path, 2)))
+    path = latest_checkpoint(tmp_path)
+    data = load_checkpoint(path)
+    for key in ("reconstruction_hidden", "box_face_hidden"):
+        del data["model_config"][key]
+    save_checkpoint(path, data)
+    assert Trainer(load_config(None, tiny_overrides(synthetic_root, tmp_path, 4)), resume=True).step == 2
+    # a recorded width that differs from the run's is still another model
+    data["model_config"]["box_face_hidden"] = [8, 8, 8]
+    save_checkpoint(path, data)
+    with pytest.raises(ValueError, match="another model configuration"):
+        Trainer(load_config(None, tiny_overrides(synthetic_root, tmp_path, 4)), resume=True)
 
 
 @pytest.mark.slow

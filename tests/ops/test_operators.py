@@ -138,3 +138,17 @@ def test_operators_refuse_mixed_dtypes_instead_of_reading_them_as_another_type()
     directions, kernel, flat, support = _response_inputs(dtype=torch.float32, grad=False)
     with pytest.raises(ValueError, match="one dtype"):
         operators.kernel_response_max(directions, kernel.double(), flat, support, False)
+
+
+def test_the_native_switch_is_a_compile_time_constant_without_importing_dynamo_at_import():
+    # the marker set by hand is the one torch's decorator sets (a torch upgrade that changes it fails here)
+    import torch._dynamo
+
+    marked = torch.compiler.assume_constant_result(lambda: True)
+    assert marked._dynamo_marked_constant is True and native._enabled._dynamo_marked_constant is True
+    code = "import sys, torch, hspose.inference; print('torch._dynamo' in sys.modules)"
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -16,6 +16,7 @@ from hspose.checkpoint import load_checkpoint
 from hspose.config import config_to_dict
 from hspose.engine.rng_state import capture_rng, restore_rng
 from hspose.engine.run_folder import git_revision, newest_intact_checkpoint
+from hspose.model.hspose import HSPoseConfig
 
 __all__ = ["training_state", "restore_training_state", "resume_latest"]
 
@@ -47,7 +48,9 @@ def restore_training_state(trainer: Any, path: Path, data: dict | None = None) -
     for key in ("optimizer", "scheduler", "step", "rng"):
         if key not in data:
             raise ValueError(f"{path} is not a training checkpoint (no {key!r}); it cannot be resumed")
-    if data["model_config"] != trainer.model.config.to_dict():
+    # Compared as configurations, so that a checkpoint written before a field was added (with its
+    # default) still resumes.
+    if HSPoseConfig.from_dict(data["model_config"]) != trainer.model.config:
         raise ValueError(f"{path} was trained with another model configuration; cannot resume")
     trainer.model.load_state_dict(data["model"])
     trainer.optimizer.load_state_dict(data["optimizer"])

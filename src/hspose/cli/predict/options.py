@@ -91,7 +91,7 @@ def build_estimator(args):
 
     max_depth = MAX_DEPTH if args.max_depth is None else args.max_depth
     checkpoint = Path(args.checkpoint)
-    if checkpoint.suffix == ".onnx":
+    if checkpoint.suffix.lower() == ".onnx":
         if not checkpoint.is_file():
             raise FileNotFoundError(f"ONNX model not found: {checkpoint}")
         return PoseEstimator.from_onnx(checkpoint, seed=args.seed, threads=args.threads, max_depth=max_depth)

@@ -152,12 +152,16 @@ def disabled():
         yield
 
 
-@torch.compiler.assume_constant_result
 def _enabled() -> bool:
     """Built and not switched off in this thread. ``torch.compile`` evaluates it once while tracing
     (a compiled graph keeps the path it was traced with), instead of breaking the graph on the
     loader's lock and ctypes objects."""
     return not _switched_off.active and available()
+
+
+# What torch.compiler.assume_constant_result sets, without its import of torch._dynamo (about a
+# second at `import hspose`); tests/ops/test_operators.py checks that the decorator still sets it.
+_enabled._dynamo_marked_constant = True  # type: ignore[attr-defined]
 
 
 def supports(*tensors: Tensor | None) -> bool:

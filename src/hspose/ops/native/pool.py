@@ -78,5 +78,8 @@ def run_split(function: Callable[..., int], total: int, work: int, arguments: tu
     pool = executor()
     bounds = [total * i // threads for i in range(threads + 1)]
     futures = [pool.submit(function, bounds[i], bounds[i + 1], *arguments) for i in range(threads)]
-    for future in futures:
-        check_status(future.result())
+    # Every range finishes before any status is raised: an early raise would free the output
+    # tensors while the other ranges still write into them.
+    statuses = [future.result() for future in futures]
+    for status in statuses:
+        check_status(status)
