@@ -35,6 +35,7 @@ autocast around the whole forward, on a 2-core AVX-512 BF16 CPU.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import threading
 from collections.abc import Sequence
@@ -67,7 +68,8 @@ def check_precision(precision: str) -> str:
     return precision
 
 
-def bfloat16_flags() -> set[str]:
+@functools.cache
+def bfloat16_flags() -> frozenset[str]:
     """The native-bfloat16 flags of this CPU (empty where it has none or they cannot be read)."""
     found = set()
     try:  # the CPU features PyTorch itself dispatches on (cpuinfo), on every platform it supports
@@ -83,7 +85,7 @@ def bfloat16_flags() -> set[str]:
                     break
     except OSError:
         pass
-    return found
+    return frozenset(found)
 
 
 def native_bfloat16(device: str | torch.device) -> bool:

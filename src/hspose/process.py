@@ -32,7 +32,16 @@ import sys
 
 from hspose.allocator import retain_freed_memory
 
-__all__ = ["prefer_passive_wait", "torch_threads", "configure_process", "retain_freed_memory"]
+__all__ = ["prefer_passive_wait", "torch_threads", "configure_process", "retain_freed_memory", "usable_cores"]
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity (a container or ``taskset`` limit), where
+    the system reports one, else the machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def prefer_passive_wait() -> bool:

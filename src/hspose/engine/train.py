@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import sys
 import time
@@ -55,7 +54,7 @@ from hspose.engine.train_state import restore_training_state, resume_latest, tra
 from hspose.engine.training_data import TrainingData, build_datasets, held_out_dataset, training_axes
 from hspose.losses.criterion import HSPoseCriterion, LossWeights
 from hspose.model.hspose import HSPose
-from hspose.process import torch_threads
+from hspose.process import torch_threads, usable_cores
 from hspose.structures import PoseSample, collate
 
 __all__ = ["Trainer", "train", "training_threads", "build_datasets", "git_revision", "latest_checkpoint", "collate",
@@ -81,7 +80,7 @@ def training_threads(config: ExperimentConfig) -> int:
     and :meth:`Trainer.run` holds it only while it runs (a step called outside ``run`` computes
     at the caller's count); a program that wants the command's setting for the whole process
     calls ``hspose.process.configure_process(threads=training_threads(config))``."""
-    return config.train.threads or max(1, (os.cpu_count() or 2) - config.data.workers)
+    return config.train.threads or max(1, usable_cores() - config.data.workers)
 
 
 class Trainer:

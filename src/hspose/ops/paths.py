@@ -9,7 +9,9 @@
   PyTorch expression, chunked where its temporaries are large; under the accelerator rules it is
   also the code a GPU runs.
 
-Each op calls :func:`choose` once, at its one dispatch point, and branches on the answer there.
+Each op calls :func:`choose` at its one dispatch point and branches on the answer there; an op
+whose reference path is built from other ops (``add_parts_`` from ``add_upsampled_``) lets those
+choose for themselves.
 """
 
 from __future__ import annotations

@@ -147,7 +147,9 @@ def disabled():
 
     The native kernels sum in their own order, so their float32 features differ from the operator
     path's in the last bits; feature-space neighbour selection (RF-F) can then order a near-tie
-    differently. ``hspose.export`` checks a graph against the path it was traced from."""
+    differently. ``hspose.export`` checks a graph against the path it was traced from. A graph that
+    ``torch.compile`` traced outside this switch keeps the native path inside it (the switch is a
+    constant of the trace); compile inside the switch for the PyTorch path."""
     with _switched_off.on():
         yield
 

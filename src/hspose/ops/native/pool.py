@@ -21,6 +21,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
+from hspose.process import usable_cores
+
 __all__ = ["executor", "run_split", "check_status", "PARALLEL_MIN_WORK"]
 
 # Work items below this many multiply-adds run on the calling thread: a pool hand-off costs ~50 µs.
@@ -31,19 +33,14 @@ _executor: ThreadPoolExecutor | None = None
 _owner_pid = 0
 
 
-def _usable_cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def executor() -> ThreadPoolExecutor:
     """This process's pool (created on first use; the same object until the process ends)."""
     global _executor, _owner_pid
     with _lock:
+        # The pid check beside the at-fork reset: a fork made outside Python (a C extension calling
+        # fork()) skips register_at_fork, and the child must still not wait on the parent's threads.
         if _executor is None or _owner_pid != os.getpid():
-            _executor = ThreadPoolExecutor(max_workers=_usable_cores(), thread_name_prefix="hspose-native")
+            _executor = ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="hspose-native")
             _owner_pid = os.getpid()
         return _executor
 
